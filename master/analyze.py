@@ -455,3 +455,77 @@ def register(subparsers) -> None:
     a.add_argument("--ablation", metavar="JSON", help="instead: tuned I-BTSMC with one lever "
                    "taken back at a time, both cases, written to this JSON file")
     a.set_defaults(func=_cmd)
+
+
+# --- the guide wheel under perfect tracking (issue 9, Case 2 mismatch) ---------------------
+#: |x4| beyond which the wheel has escaped (rad/s; Case 2's d4 = 1.5 x4^2 sin 2t then blows up
+#: within ~1 / (1.5 |x4|) s)
+WHEEL_ESCAPE = 50.0
+
+
+def wheel_zero_dynamics(params, case: int = 2, t_end: float = 20.0, shaping_T: float = 0.5,
+                        rtol: float = 1e-9) -> dict:
+    """The guide wheel's zero dynamics: the plant `params` (a PlantParams, the true one) with
+    the vehicle on the reference exactly, x1 = x1r(t) (the tuned controllers' shaped reference
+    of Case `case` from x(0) = 0, cdv_controller_core's transient shaping), the winch angle
+    whatever cable 1 needs for that (F1 = (M + dM)(x1r'' - d2 - df2) + F2 + F_d, solved for
+    delta1), and the wheel free under F2, F3, its bearing damping and the case's d4 + df4:
+
+        x3' = x4,  J2 x4' = R (F2 - F3) - c_wheel x4 + J2 (d4 + df4)
+
+    Any controller that tracks x1 exactly leaves the wheel to these dynamics (relative degree 4
+    from u to x1; the wheel is the 2-state remainder). Integrated by solve_ivp (DOP853, rtol
+    `rtol`) piece by piece of the case. Returns {"escape_t": the time |x4| passes WHEEL_ESCAPE
+    or None, "max_x4": max |x4|, "omega0": sqrt(3 K21 R^2 / J2) of the linear cable (rad/s)}."""
+    import numpy as np
+    from scipy.integrate import solve_ivp
+
+    cc, pm = _ctrl_module()
+    ctrl = cc.make_controller("IBTSMC", "tuned", trajectory_case=case)
+    ctrl.reset(0.0, [0.0] * 6)
+    ctrl._e0 = None
+
+    def ref(t):
+        r = cc.reference(t, case)
+        return ctrl._shaped(t, [0.0] * 6, r, shaping_T) if shaping_T > 0.0 else tuple(r) + (0.0,)
+    p = params
+    m, R = p.mass, p.R
+
+    def delta_for(F, K1, K3):
+        """delta with K1 delta + K3 delta^3 + T0 = F (monotone for K1 > 0, K3 >= 0)."""
+        c = F - p.T0
+        if K3 == 0.0:
+            return c / K1
+        roots = np.roots([K3, 0.0, K1, -c])
+        return float(min(roots, key=lambda z: abs(z.imag)).real)
+
+    def rhs(t, y, piece_t):
+        x1, v1, a1 = ref(t)[:3]
+        x3, x4 = y
+        x = [x1, v1, x3, x4, 0.0, 0.0]
+        d2, d4, _, df2, df4, _ = pm.uncertainties(t, x, case, piece_t, p.disturbance_scale)
+        e2 = x1 - R * x3
+        F2 = p.K21 * e2 + p.K22 * e2 ** 3 + p.T0
+        F1 = m * (a1 - d2 - df2) + F2 + pm.drag(v1, p)
+        x5 = (delta_for(F1, p.K11, p.K12) + x1) / R
+        e3 = R * x3 - R * x5
+        F3 = p.K31 * e3 + p.K32 * e3 ** 3 + p.T0
+        return [x4, (R * (F2 - F3) - p.c_wheel * x4) / p.J2 + d4 + df4]
+
+    def escaped(t, y, piece_t):
+        return abs(y[1]) - WHEEL_ESCAPE
+    escaped.terminal = True
+    edges = [0.0, 5.0, 15.0, t_end] if case == 2 else [0.0, t_end]
+    edges = [e for e in edges if e <= t_end]
+    y0, max_x4, esc = [0.0, 0.0], 0.0, None
+    for a, b in zip(edges[:-1], edges[1:]):
+        mid = 0.5 * (a + b)
+        sol = solve_ivp(rhs, (a, b), y0, method="DOP853", rtol=rtol, atol=1e-12,
+                        args=(mid,), events=escaped)
+        max_x4 = max(max_x4, float(np.max(np.abs(sol.y[1]))))
+        if sol.t_events[0].size:
+            esc = float(sol.t_events[0][0])
+            break
+        y0 = list(sol.y[:, -1])
+    return {"escape_t": esc, "max_x4": max_x4,
+            "omega0": math.sqrt(3.0 * p.K21 * R * R / p.J2)}

@@ -267,9 +267,12 @@ def cross_check(prep, out: Path, stop_time: float | None = None) -> list[Path]:
         for j, n in enumerate(outputs):
             run = [r[col[f"{inst}.{n}"]] for r in result.rows]
             feedthrough = variables[n].depends_on is None or bool(variables[n].depends_on)
+            # rounding relative to the output's range over the run (a pressure that passes
+            # 2e3 Pa on its way to 1e7 Pa carries the rounding of 1e7), not to its value now
+            scale = max([1.0] + [abs(v) for v in run])
             for k in (range(1) if feedthrough else range(len(times))):
                 a, b = ref_rows[k][j], run[k]
-                if abs(a - b) > 1e-12 * max(1.0, abs(b)):
+                if abs(a - b) > 1e-12 * scale:
                     raise RuntimeError(f"{model}: alone on its inputs, {n} at t = {times[k]:.9g} s "
                                        f"is {a!r}, in the scenario's run {b!r}")
         d = root / model

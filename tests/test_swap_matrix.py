@@ -80,10 +80,12 @@ def test_swap(controller, actuator, case):
 
 
 def test_hydraulic_scenario_with_the_ideal_actuator_is_the_plain_case():
-    """`--set actuator.ideal=true` turns the hydraulic scenario into the paper's sat(u): the
-    same run as the plain case file (the controller's measured tau_s = its own sat(u))."""
+    """`--set actuator.ideal=true controller.act_bw=0` turns the hydraulic scenario into the
+    paper's sat(u): the same run as the plain case file (the controller's measured tau_s = its
+    own sat(u); act_bw = 0: the controller knows the actuator is ideal)."""
     _, plain, _ = run(SCENARIOS[("ideal", 1)], "IBTSMC", 1.0)
-    _, hyd, _ = run(SCENARIOS[("hydraulic", 1)], "IBTSMC", 1.0, ["actuator.ideal=true"])
+    _, hyd, _ = run(SCENARIOS[("hydraulic", 1)], "IBTSMC", 1.0,
+                    ["actuator.ideal=true", "controller.act_bw=0"])
     assert plain.status == hyd.status == "ok"
     p = np.asarray(plain.rows, dtype=float)
     q = np.asarray(hyd.rows, dtype=float)

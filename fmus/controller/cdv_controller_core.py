@@ -79,6 +79,9 @@ PAPER_GAINS: dict[str, float] = {
     "est_rate_sigma": 1e-3,
     # lever est_radius: adaptation rate of the angle scale rho = R_true / R (1/s)
     "est_radius_rate": 0.5,
+    # the actuator known to the controller (issue 9): the closed-loop -3 dB bandwidth of the
+    # winch drive's torque response, Hz (0 = the paper's ideal torque source sat(u), eq. 2)
+    "act_bw": 0.0,
 }
 PAPER_LEVERS: dict[str, bool] = {"true_chain": False, "exact_derivatives": False,
                                  "sampled_do_rate": False, "clamp_integral": False, "aw_start": False,
@@ -139,7 +142,7 @@ _POSITIVE = {"k1", "k2", "k3", "k4", "k5", "k6", "lambda", "tau", "sigma", "Psi"
              "tau_i", "n_i", "rbf_width", "rbf_pos_scale", "rbf_rate_scale", "rbf_y_scale", "k_aw",
              "mu_aw", "est_sigma_pos", "est_sigma_rate", "est_noise_window", "est_rate_sigma"}
 #: gains that must be >= 0
-_NONNEGATIVE = ("leakage", "shaping_T", "est_q_acc", "est_q2", "est_q4", "est_q6",
+_NONNEGATIVE = ("leakage", "shaping_T", "act_bw", "est_q_acc", "est_q2", "est_q4", "est_q6",
                 "est_radius_rate")
 
 GAIN_DOC = {
@@ -223,6 +226,10 @@ LEVER_DOC = {
                        "known model (cdv_state_estimator) before the chain (lever; paper = false)",
 }
 GAIN_DOC.update({
+    "act_bw": "closed-loop -3 dB bandwidth of the actuator's torque response, Hz (0 = ideal "
+              "torque source, eq. 2): with act_bw > 0 the inner loops (k3 and the last step's "
+              "tau, lambda, or k6 for I-BC) are scaled down so that their bandwidth stays at "
+              "most ACT_SEPARATION = 1/10 of the actuator's",
     "est_sigma_pos": "state estimator: design noise (per sample) of the measured positions "
                      "x1 (m), x3, x5 (rad)",
     "est_sigma_rate": "state estimator: design noise (per sample) of the measured rates "
@@ -241,6 +248,30 @@ for _i in (2, 4, 6):
     GAIN_DOC[f"est_q{_i}"] = (f"state estimator: intensity of d{_i}' (random walk of the "
                               f"uncertainty of x{_i}'), (m/s3)^2 s or (rad/s3)^2 s: sets the "
                               f"disturbance bandwidth (q / (sigma_rate^2 dt))^(1/4)")
+
+
+#: act_bw: the inner loops' bandwidth (tau + lambda, or k6) at most this fraction of the
+#: actuator's 2 pi act_bw (the cascade rule: an inner loop well inside the actuator's bandwidth)
+ACT_SEPARATION = 0.1
+
+
+def actuator_scaled(vals: dict, kind: str) -> dict:
+    """The gains with the inner loops (k3 and the last step: tau and lambda, k6 for I-BC)
+    scaled by c = min(1, ACT_SEPARATION * 2 pi act_bw / w_inner), w_inner = tau + lambda
+    (k6 for I-BC), so that the loop that the actuator closes stays within its bandwidth;
+    act_bw = 0 (ideal actuator): unchanged. Measured in docs/robustness.md: the tuned inner
+    loops (45 1/s) through the 24.8 Hz HydraulicWinch diverge in Case 2 at a scale >= 0.55
+    and track at <= 0.45."""
+    bw = vals["act_bw"]
+    if bw <= 0.0:
+        return vals
+    names = ("k3", "k6") if kind == "IBC" else ("k3", "tau", "lambda")
+    w_inner = vals["k6"] if kind == "IBC" else vals["tau"] + vals["lambda"]
+    c = min(1.0, ACT_SEPARATION * 2.0 * math.pi * bw / w_inner)
+    out = dict(vals)
+    for name in names:
+        out[name] = vals[name] * c
+    return out
 
 
 def preset_values(kind: str, preset: str) -> dict:
@@ -401,7 +432,8 @@ class Controller:
                            uncertainty_input=bool(vals["est_do_rate"] and vals["state_estimator"]))
         spec = _true_spec(self.p) if self.true_chain else _paper_spec(self.p)
         rbfs = _rbfs(vals, self.true_chain) if opt.estimator == "IE" else None
-        self.core = ChainCore(spec, _core_gains(vals, self.true_chain), opt, rbfs)
+        self.core = ChainCore(spec, _core_gains(actuator_scaled(vals, kind), self.true_chain),
+                              opt, rbfs)
         self.est = None
         if vals["state_estimator"]:
             self.est = StateEstimator(self.p, vals["est_sigma_pos"], vals["est_sigma_rate"],
@@ -462,7 +494,7 @@ class Controller:
         unc = wts = None
         if self.est is not None:   # the chain sees the estimate, not the raw measurement
             self._y = y_raw        # the noise monitor's input: the measurement itself
-            self._est_post = self.est.correct(x)
+            self._est_post = self.est.correct(x, y_raw)
             x, dh = self._est_post[0], self._est_post[1]
             if self._do_rate:      # the estimator's uncertainties give the observers' rate
                 sig = self.est.noise_sigma()

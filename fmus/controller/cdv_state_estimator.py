@@ -303,6 +303,8 @@ class StateEstimator:
         self._e1_prev: Optional[list] = None
         self._m_prev: Optional[list] = None
         self._n_pred = 0
+        self._y_last: Optional[list] = None   # the raw measurement of the last sample
+        self.hold = [0.0] * 6   # running fraction of samples that repeat the previous one
         # the factor between the filter's coordinates and the measurement (x = scale * y per
         # channel; the controller's est_radius scales the angles): the monitor works on the
         # measurement itself, so that a moving scale is not read as noise
@@ -317,17 +319,28 @@ class StateEstimator:
             return [self.sigma_pos, self.sigma_rate] * 3
         return [math.sqrt(v / 6.0) for v in self.ms]
 
-    def correct(self, y: Sequence[float]) -> tuple:
+    def correct(self, y: Sequence[float], raw: Optional[Sequence[float]] = None) -> tuple:
         """(x_hat, d_hat, d_hat') a posteriori for the measurement y; pure (the prior is not
-        moved)."""
+        moved). `raw`: the measurement as the sensors gave it (y = scale * raw, default y).
+        A channel whose raw value repeats the previous sample's exactly brings no new
+        measurement (a sensor that samples slower than the controller holds its last value,
+        e.g. a 10 Hz DVL): its innovation is not used (the axis is corrected by its other
+        channel); real measurement noise never repeats a float exactly."""
         if not self.started or self.K is None:
             return [float(v) for v in y], list(self.d), list(self.dd)
         x = list(self.x)
         d = list(self.d)
         dd = list(self.dd)
+        last = self._y_last
+        r = y if raw is None else raw
         for j, (ip, iv) in enumerate(AXES):
             ep = y[ip] - self.x[ip]
             ev = y[iv] - self.x[iv]
+            if last is not None:
+                if r[ip] == last[ip]:
+                    ep = 0.0
+                if r[iv] == last[iv]:
+                    ev = 0.0
             K = self.K[j]
             x[ip] += K[0][0] * ep + K[0][1] * ev
             x[iv] += K[1][0] * ep + K[1][1] * ev
@@ -361,6 +374,15 @@ class StateEstimator:
         d = [d2 + dt * r2, d4 + dt * r4, d6 + dt * r6]
         if not math.isfinite(x1 + x2 + x3 + x4 + x5 + x6 + d[0] + d[1] + d[2] + r2 + r4 + r6):
             raise FloatingPointError("state estimate turned non-finite")
+        if y is not None:
+            y = [float(v) for v in y]
+            if self._y_last is not None:   # the channels' hold fractions (see adaptive_gains)
+                g = dt / self.window
+                g = 1.0 if g > 1.0 else g
+                hold = self.hold
+                for c in range(6):
+                    hold[c] += g * ((1.0 if y[c] == self._y_last[c] else 0.0) - hold[c])
+            self._y_last = y
         if self.adaptive and y is not None:
             self._observe_noise(y, x_post, x, dt)
         self.x = x
@@ -407,6 +429,14 @@ class StateEstimator:
             if tab is None:
                 tab = tabs[q] = gain_table(dt, self.q_acc, q, self.order)
             cp, cv = c[2 * j], c[2 * j + 1]
-            out.append(interpolated_gain(tab, cp * cp * ms[2 * j] / 6.0,
-                                         cv * cv * ms[2 * j + 1] / 6.0))
+            # a channel that holds its value (fresh in a fraction 1 - h of the samples, a
+            # slower sensor) counts with its variance / (1 - h)^2: a 10 Hz sensor read at
+            # 1 kHz (h = 0.99) weighs 1e-4 of a fresh one, since its value is up to a sample
+            # period old; the axis leans on its other channel
+            fp = 1.0 - self.hold[2 * j]
+            fv = 1.0 - self.hold[2 * j + 1]
+            fp = 1e-3 if fp < 1e-3 else fp
+            fv = 1e-3 if fv < 1e-3 else fv
+            out.append(interpolated_gain(tab, cp * cp * ms[2 * j] / 6.0 / (fp * fp),
+                                         cv * cv * ms[2 * j + 1] / 6.0 / (fv * fv)))
         return out

@@ -1,0 +1,148 @@
+"""Issue 9, second round: the controller that knows its actuator (act_bw), the state
+estimator's handling of sensors slower than the controller (held values), and the guide
+wheel's zero dynamics that explain Case 2's mismatch divergences (docs/robustness.md)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cdvsim.fmus.controller import cdv_controller_core as cc
+from cdvsim.fmus.controller import cdv_state_estimator as se
+from cdvsim.fmus.plant import cdv_plant_model as pm
+from cdvsim.master import analyze, run_cmd
+
+H = 1e-3
+
+
+# --- act_bw: the inner loops within the actuator's bandwidth ------------------------------
+def test_act_bw_scales_the_inner_loops_by_the_cascade_rule():
+    v = cc.preset_values("IBTSMC", "tuned")
+    assert cc.actuator_scaled(v, "IBTSMC") is v          # act_bw = 0: the paper's ideal source
+    v = dict(v, act_bw=24.8)
+    c = 0.1 * 2.0 * math.pi * 24.8 / (15.0 + 30.0)      # closed form, 0.3463
+    s = cc.actuator_scaled(v, "IBTSMC")
+    assert s["k3"] == pytest.approx(15.0 * c) and s["tau"] == pytest.approx(15.0 * c)
+    assert s["lambda"] == pytest.approx(30.0 * c)
+    assert s["k1"] == v["k1"] and s["k2"] == v["k2"] and s["lambda2"] == v["lambda2"]
+    # a fast actuator changes nothing (c clamps at 1); I-BC scales k6 instead of tau, lambda
+    assert cc.actuator_scaled(dict(v, act_bw=1e3), "IBTSMC")["tau"] == v["tau"]
+    vb = dict(cc.preset_values("IBC", "tuned"), act_bw=24.8)
+    sb = cc.actuator_scaled(vb, "IBC")
+    assert sb["k6"] == pytest.approx(45.0 * c) and sb["tau"] == vb["tau"]
+    with pytest.raises(ValueError, match="act_bw"):
+        cc.make_controller("IBTSMC", act_bw=-1.0)
+
+
+@pytest.mark.parametrize("scenario,window,bound", [
+    ("case2_hydraulic", (14.0, 16.0), 0.03),     # the 15 s switch: measured 1.36 cm
+    ("case1_realistic", (6.0, 8.0), 0.02),       # measured 0.82 cm over [6, 8] s
+])
+def test_rows_through_the_winch_on_a_short_horizon(scenario, window, bound, tmp_path):
+    """The hydraulic Case 2 row (diverged before act_bw: 1.95e4 cm) and the realistic Case 1
+    row (diverged before the held-channel handling: 1.23e3 cm), on a short horizon."""
+    prep = run_cmd.prepare(scenario, None, None, [])
+    prep = run_cmd.shorten(prep, window[1])
+    res = run_cmd.execute(prep)
+    assert res.status == "ok"
+    col = {c: i for i, c in enumerate(res.columns)}
+    t = np.asarray(res.times)
+    rows = np.asarray(res.rows, dtype=float)
+    ref = np.array([cc.reference(tk, 2 if scenario.startswith("case2") else 1)[0] for tk in t])
+    m = (t >= window[0] - 1e-9) & (t <= window[1] + 1e-9)
+    err = np.max(np.abs(rows[m, col["plant.x1"]] - ref[m]))
+    assert err < bound
+
+
+# --- the estimator and a sensor slower than the controller --------------------------------
+def _held_run(period_steps, bias=0.0, t_end=3.0):
+    """The estimator on Case 1's plant under a sinusoidal torque, fed exact positions and
+    rates every step except the vehicle's rate x2: sampled every `period_steps` steps, held
+    in between, with `bias` (m/s). Returns (max |x2_hat - x2| over [1, t_end], estimator)."""
+    v = cc.preset_values("IBTSMC", "tuned")
+    p = pm.PlantParams()
+    est = se.StateEstimator(p, v["est_sigma_pos"], v["est_sigma_rate"], v["est_q_acc"],
+                            (v["est_q2"], v["est_q4"], v["est_q6"]), adaptive=True,
+                            window=v["est_noise_window"])
+    rng = np.random.default_rng(3)
+    x = [0.0] * 6
+    est.reset(x)
+    held = 0.0
+    err = 0.0
+    for k in range(int(round(t_end / H))):
+        t = k * H
+        if k % period_steps == 0:
+            held = x[1] + bias
+        # white noise of 1e-4 (m, rad; m/s, rad/s) on every fresh channel: real noise never
+        # repeats a float, so only the held channel repeats
+        y = list(np.asarray(x) + 1e-4 * rng.standard_normal(6))
+        y[1] = held
+        post = est.correct(y)
+        if t >= 1.0:
+            err = max(err, abs(post[0][1] - x[1]))
+        tau = 100.0 * math.sin(3.0 * t)
+        est.predict(post, tau, H, y=y)
+        x = pm.advance(t, x, tau, H, p, 1)
+    return err, est
+
+
+def test_a_held_channel_is_recognised_and_down_weighted():
+    """A 10 Hz velocity sensor (held for 100 samples) with a 5 cm/s bias: the estimator
+    measures its hold fraction (0.99) and leans on the position channel, so the velocity
+    estimate does not follow the stale, biased value (max error 5e-3 m/s, measured 3.1e-3;
+    the same channel fresh every sample pulls it to the bias: 5.0e-2)."""
+    err_held, est = _held_run(100, bias=0.05)
+    assert est.hold[1] > 0.95 and max(est.hold[c] for c in (0, 2, 3, 4, 5)) < 0.05
+    assert err_held < 5e-3
+    err_fresh, est_f = _held_run(1, bias=0.05)
+    assert est_f.hold[1] < 0.05
+    assert err_fresh > 4 * err_held       # the fresh, biased channel is trusted (and wrong)
+
+
+def test_a_repeated_value_is_not_a_new_measurement():
+    """correct(): a channel equal to its previous sample brings no innovation: the
+    posterior is the same whatever stale value it repeats from the prior's point of view."""
+    v = cc.preset_values("IBTSMC", "tuned")
+    est = se.StateEstimator(pm.PlantParams(), v["est_sigma_pos"], v["est_sigma_rate"],
+                            v["est_q_acc"], (v["est_q2"], v["est_q4"], v["est_q6"]))
+    y0 = [0.0, 0.3, 0.0, 0.3, 0.0, 0.3]
+    est.reset(y0)
+    est.predict(est.correct(y0), 10.0, H, y=y0)
+    y_rep = [1e-4, 0.3, 2e-4, 0.31, 3e-4, 0.3]      # x2 and x6 repeat y0 exactly
+    y_new = [1e-4, 0.3 + 1e-9, 2e-4, 0.31, 3e-4, 0.3 - 1e-9]
+    a, b = est.correct(y_rep), est.correct(y_new)
+    assert a[0] != b[0]                              # a changed value is used
+    # the repeated channels: as if their innovation were zero
+    ep = [y_rep[i] - est.x[i] for i in range(6)]
+    xs = list(est.x)
+    for j, (ip, iv) in enumerate(se.AXES):
+        e_v = 0.0 if iv in (1, 5) else ep[iv]
+        xs[ip] += est.K[j][0][0] * ep[ip] + est.K[j][0][1] * e_v
+    assert a[0][0] == pytest.approx(xs[0], rel=1e-15, abs=1e-18)
+    assert a[0][4] == pytest.approx(xs[4], rel=1e-15, abs=1e-18)
+
+
+# --- the guide wheel's zero dynamics ------------------------------------------------------
+def test_wheel_zero_dynamics_nominal_is_bounded_and_a_small_radius_escapes():
+    """Case 2 with the vehicle exactly on the shaped reference: the nominal wheel stays
+    bounded (max |x4| 1.35 rad/s); with R = 0.8 m its linear frequency sqrt(3 K R^2 / J2) =
+    2.19 rad/s sits next to d4's 2 rad/s forcing and it escapes in the middle piece (at
+    7.11 s; the closed-loop divergences of docs/robustness.md fall between 7.1 and 7.6 s)."""
+    nom = analyze.wheel_zero_dynamics(pm.PlantParams())
+    assert nom["escape_t"] is None and nom["max_x4"] < 3.0
+    assert nom["omega0"] == pytest.approx(math.sqrt(3 * 250.0 / 100.0))
+    small = analyze.wheel_zero_dynamics(pm.PlantParams(R=0.8))
+    assert small["escape_t"] is not None and 5.0 < small["escape_t"] < 15.0
+    assert small["omega0"] == pytest.approx(math.sqrt(3 * 250.0 * 0.64 / 100.0))
+
+
+def test_wheel_zero_dynamics_matches_the_closed_loop_wheel():
+    """The zero dynamics are what the tuned loop leaves to the wheel: over Case 2's first
+    10 s the largest wheel rate of the closed loop (ideal sensors) and of the perfect-tracking
+    wheel agree within 0.02 rad/s (measured 1.3371 and 1.3348 rad/s)."""
+    from cdvsim.master import loop
+    res = loop.simulate_closed_loop("IBTSMC", "tuned", 2, t_end=10.0)
+    zd = analyze.wheel_zero_dynamics(pm.PlantParams(), 2, t_end=10.0)
+    assert zd["escape_t"] is None
+    assert abs(np.max(np.abs(res["x"][:, 3])) - zd["max_x4"]) < 0.02
