@@ -236,7 +236,8 @@ def aggregate(cols: list[str], rows: list[list[str]]) -> dict:
     return out
 
 
-def wheel_check(cols: list[str], rows: list[list[str]], case: int = 2) -> dict:
+def wheel_check(cols: list[str], rows: list[list[str]], case: int = 2,
+                t_end: float = 20.0) -> dict:
     """Per controller, the mismatch samples of Case `case` against the guide wheel's zero
     dynamics of their plant (analyze.wheel_zero_dynamics: the vehicle on the reference
     exactly, the wheel free): {ctrl: {"diverged": n, "diverged_escape": of those, how many
@@ -257,7 +258,8 @@ def wheel_check(cols: list[str], rows: list[list[str]], case: int = 2) -> dict:
         i = int(d["sample"])
         if i not in esc:
             vals = {n.split(".", 1)[1]: float(d[n]) for n in names if _num(d.get(n)) is not None}
-            esc[i] = wheel_zero_dynamics(pm.PlantParams(**vals), case, rtol=1e-7)["escape_t"]
+            esc[i] = wheel_zero_dynamics(pm.PlantParams(**vals), case, t_end,
+                                         rtol=1e-7)["escape_t"]
         e = _num(d.get("x1_true_max_abs"))
         div = not (d["status"] == "ok" and e is not None and e <= DIVERGED_M)
         o = out.setdefault(ctrl, {"diverged": 0, "diverged_escape": 0, "kept": 0, "kept_escape": 0})
@@ -495,7 +497,7 @@ def _cmd_robustness(args) -> int:
     if status is not None:
         return status
     agg = aggregate(cols, rows)
-    wheel = wheel_check(cols, rows) if plan.samples > 1 else None
+    wheel = wheel_check(cols, rows, t_end=plan.stop_time or 20.0) if plan.samples > 1 else None
     write_json_atomic(out / "table.json", {
         "wheel_zero_dynamics_case2": wheel,
         "targets": {f"{r}/case{k}": v for (r, k), v in TARGETS.items()},
