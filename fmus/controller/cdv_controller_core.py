@@ -120,7 +120,11 @@ _TUNED_COMMON = {
     # the angles scaled by an online estimate of R_true / R (a radius off by 20 % made the
     # known model's cable deformations wrong by metres: divergence under mismatch)
     "est_adaptive": True, "est_do_rate": True, "est_radius": True,
-    "est_q2": 0.05, "est_q4": 0.05, "est_q6": 0.05,
+    # q2 = 0.01 on the vehicle's axis: with a velocity sensor slower than the controller
+    # (the realistic suite's 10 Hz DVL, down-weighted as held) the filter takes x2 from the
+    # position alone, where q2 = 0.05 puts d2's bandwidth at ~41 1/s and the torque noise at
+    # 280-340 N.m RMS; 0.01: 53 N.m, at +0.4 cm of the Case 2 noise row (docs/robustness.md)
+    "est_q2": 0.01, "est_q4": 0.05, "est_q6": 0.05,
 }
 TUNED_DEVIATIONS: dict[str, dict] = {
     "IBTSMC": dict(_TUNED_COMMON),
