@@ -293,6 +293,13 @@ def jvp(tape: Tape, root: int, tangents: dict[int, int]) -> int:
 
 # --- code generation -------------------------------------------------------------------
 
+#: operations whose code names an argument more than once (a conditional expression): their
+#: arguments are always variables, never inlined expressions
+_MULTI_USE = ("sign", "sat", "ind")
+#: deepest nesting of inlined expressions (CPython's parser refuses about 200 levels)
+_MAX_DEPTH = 40
+
+
 def _expr(tape: Tape, k: int, name: Callable[[int], str]) -> str:
     op = tape.ops[k]
     kind = op[0]
@@ -304,6 +311,10 @@ def _expr(tape: Tape, k: int, name: Callable[[int], str]) -> str:
         return f"-{a}"
     if kind == "exp":
         return f"_exp({a})"
+    if kind == "sin":
+        return f"_sin({a})"
+    if kind == "cos":
+        return f"_cos({a})"
     if kind == "abs":
         return f"abs({a})"
     if kind == "sign":
@@ -319,28 +330,53 @@ def _expr(tape: Tape, k: int, name: Callable[[int], str]) -> str:
 
 def generate_source(tape: Tape, leaves: Sequence[Node], outputs: Sequence, fname: str = "f") -> str:
     """Python source of `def fname(inputs): ... return (outputs...)`, where inputs is a sequence
-    of the leaf values in the order of `leaves`."""
+    of the leaf values in the order of `leaves`.
+
+    A node used once (by one other node, not an output) is written into its user's expression
+    in parentheses instead of a variable of its own: the same operations on the same operands
+    (so the same values bit for bit), fewer loads and stores."""
     out_ids = [o.k if isinstance(o, Node) else tape.const(o) for o in outputs]
     leaf_pos = {leaf.k: j for j, leaf in enumerate(leaves)}
     order = _reachable(tape, out_ids)
+    ops = tape.ops
+    uses: dict[int, int] = {}
+    for k in order:
+        op = ops[k]
+        if op[0] in ("leaf", "const"):
+            continue
+        args = op[1][:2] if op[0] in _BINARY else op[1][:1]
+        for a in args:
+            # an argument of a conditional expression is named more than once: keep a variable
+            uses[a] = uses.get(a, 0) + (2 if op[0] in _MULTI_USE else 1)
+    for k in out_ids:
+        uses[k] = uses.get(k, 0) + 2
+    inline: dict[int, tuple[str, int]] = {}   # node -> (expression, nesting depth)
 
     def name(k: int) -> str:
-        op = tape.ops[k]
+        op = ops[k]
         if op[0] == "const":
             v = op[1]
             return f"({v!r})" if v < 0.0 or (v == 0.0 and op[2] < 0.0) else repr(v)
-        return f"v{k}"
+        e = inline.get(k)
+        return f"v{k}" if e is None else e[0]
 
     lines = [f"def {fname}(inputs):"]
-    used_leaves = [k for k in order if tape.ops[k][0] == "leaf"]
+    used_leaves = [k for k in order if ops[k][0] == "leaf"]
     for k in used_leaves:
         if k not in leaf_pos:
-            raise ValueError(f"leaf {tape.ops[k][1]} is not among the inputs")
+            raise ValueError(f"leaf {ops[k][1]} is not among the inputs")
         lines.append(f"    v{k} = inputs[{leaf_pos[k]}]")
     for k in order:
-        if tape.ops[k][0] in ("leaf", "const"):
+        op = ops[k]
+        if op[0] in ("leaf", "const"):
             continue
-        lines.append(f"    v{k} = {_expr(tape, k, name)}")
+        expr = _expr(tape, k, name)
+        args = op[1][:2] if op[0] in _BINARY else op[1][:1]
+        depth = 1 + max((inline[a][1] for a in args if a in inline), default=0)
+        if uses.get(k, 0) == 1 and depth < _MAX_DEPTH:
+            inline[k] = (f"({expr})", depth)
+        else:
+            lines.append(f"    v{k} = {expr}")
     lines.append("    return (" + "".join(f"{name(k)}, " for k in out_ids) + ")")
     return "\n".join(lines) + "\n"
 
@@ -350,9 +386,10 @@ def compile_function(tape: Tape, leaves: Sequence[Node], outputs: Sequence,
     """The compiled straight-line function of `generate_source`; `exp_fn` is the exponential
     it calls (math.exp; another number type's exp for a high-precision check)."""
     src = generate_source(tape, leaves, outputs, fname)
-    ns: dict = {"_exp": exp_fn}
+    ns: dict = {"_exp": exp_fn, "_sin": math.sin, "_cos": math.cos}
     exec(compile(src, f"<cdv_autodiff {fname}>", "exec"), ns)
     fn = ns[fname]
     fn.source = src
-    fn.n_ops = src.count("\n") - 1
+    out_ids = [o.k if isinstance(o, Node) else tape.const(o) for o in outputs]
+    fn.n_ops = sum(1 for k in _reachable(tape, out_ids) if tape.ops[k][0] not in ("leaf", "const"))
     return fn
