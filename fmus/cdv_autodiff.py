@@ -32,7 +32,7 @@ import math
 from typing import Callable, Iterable, Sequence
 
 # operations: name -> arity. "powc" has one node argument and a constant exponent.
-_UNARY = ("neg", "exp", "abs", "sign", "sat", "ind", "powc")
+_UNARY = ("neg", "exp", "sin", "cos", "abs", "sign", "sat", "ind", "powc")
 _BINARY = ("add", "sub", "mul", "div")
 
 
@@ -52,7 +52,8 @@ def _ind(a: float) -> float:
 
 _FOLD: dict[str, Callable] = {
     "add": lambda a, b: a + b, "sub": lambda a, b: a - b, "mul": lambda a, b: a * b,
-    "div": lambda a, b: a / b, "neg": lambda a: -a, "exp": math.exp, "abs": abs,
+    "div": lambda a, b: a / b, "neg": lambda a: -a, "exp": math.exp, "sin": math.sin,
+    "cos": math.cos, "abs": abs,
     "sign": _sign, "sat": _sat, "ind": _ind,
 }
 
@@ -214,6 +215,15 @@ def exp(v):
     return math.exp(v) if f is None else f(v)
 
 
+def sin(v):
+    """math.sin, traced on a Node (the plant's uncertainties are sines of the time)."""
+    return v._op("sin", v.k) if isinstance(v, Node) else math.sin(v)
+
+
+def cos(v):
+    return v._op("cos", v.k) if isinstance(v, Node) else math.cos(v)
+
+
 def sat(v):
     """Clip to [-1, 1] (eq. 76's boundary layer on s/Psi)."""
     return v._op("sat", v.k) if isinstance(v, Node) else _sat(v)
@@ -280,6 +290,10 @@ def jvp(tape: Tape, root: int, tangents: dict[int, int]) -> int:
                 t = tape.op("neg", ta)
             elif kind == "exp":
                 t = tape.op("mul", k, ta)
+            elif kind == "sin":
+                t = tape.op("mul", tape.op("cos", a), ta)
+            elif kind == "cos":
+                t = tape.op("neg", tape.op("mul", tape.op("sin", a), ta))
             elif kind == "abs":
                 t = tape.op("mul", tape.op("sign", a), ta)
             elif kind == "sat":

@@ -241,6 +241,42 @@ def interpolated_gain(table: list, sigma2_pos: float, sigma2_rate: float) -> lis
     return [flat[r:r + 2] for r in range(0, len(flat), 2)]
 
 
+def _model_f(acc, tau_s, d2, d4, d6, r2, r4, r6):
+    """The filter's model x' = f(s, y) over a prediction (s: the time since its start):
+    the known accelerations acc([y, tau_s]) plus d + s d' (see the module docstring)."""
+    def f(s, y):
+        a = acc([y[0], y[1], y[2], y[3], y[4], y[5], tau_s])
+        return (y[1], a[0] + d2 + s * r2, y[3], a[1] + d4 + s * r4, y[5], a[2] + d6 + s * r6)
+    return f
+
+
+_PREDICTIONS: dict = {}
+
+
+def prediction_function(p: plant.PlantParams):
+    """One RK4 step of the prediction (`_model_f` through cdv_plant_model.rk4_stages) for the
+    known model p, compiled to straight-line code (cdv_plant_model.compile_rk4; the same
+    operations as on floats): fn((x1..x6, tau_s, d2, d4, d6, d2', d4', d6', s0, sm, s1, h))
+    -> x after the step. Where p cannot be traced (slack cables), rk4_stages on floats."""
+    entry = _PREDICTIONS.get(id(p))
+    if entry is not None and entry[0] is p:
+        return entry[1]
+    try:
+        def traced(v):
+            return plant.nominal_accelerations(v[:6], v[6], p)
+        fn = plant.compile_rk4(lambda *a: _model_f(traced, *a),
+                               ("tau_s", "d2", "d4", "d6", "r2", "r4", "r6"), "prediction")
+    except TypeError:
+        acc = plant.accelerations_function(p)
+
+        def fn(v):
+            return plant.rk4_stages(_model_f(acc, *v[6:13]), v[:6], v[16], v[13], v[14], v[15])
+    if len(_PREDICTIONS) > 16:
+        _PREDICTIONS.clear()
+    _PREDICTIONS[id(p)] = (p, fn)   # p held: its id is not reused while the entry lives
+    return fn
+
+
 class StateEstimator:
     """The extended-state Kalman filter on the known model (see the module docstring).
 
@@ -344,19 +380,16 @@ class StateEstimator:
         x_post, d0, dd = post
         if self.order == 1:
             dd = [0.0, 0.0, 0.0]
-        acc = plant.accelerations_function(self.p)
         d2, d4, d6 = d0
         r2, r4, r6 = dd
         m = plant.substeps(dt, self.h_internal)
         h = dt / m
-
-        def f(s, y):
-            a = acc([y[0], y[1], y[2], y[3], y[4], y[5], tau_s])
-            return (y[1], a[0] + d2 + s * r2, y[3], a[1] + d4 + s * r4, y[5], a[2] + d6 + s * r6)
+        fn = prediction_function(self.p)
         x = list(x_post)
         for k in range(m):
             s0 = k * h
-            x = plant.rk4_stages(f, x, h, s0, s0 + 0.5 * h, s0 + h)
+            x = fn((*x, tau_s, d2, d4, d6, r2, r4, r6, s0, s0 + 0.5 * h, s0 + h, h))
+        x = list(x)
         x1, x2, x3, x4, x5, x6 = x
         d = [d2 + dt * r2, d4 + dt * r4, d6 + dt * r6]
         if not math.isfinite(x1 + x2 + x3 + x4 + x5 + x6 + d[0] + d[1] + d[2] + r2 + r4 + r6):

@@ -181,25 +181,37 @@ def uncertainties(t: float, x: State, case: int, piece_t: float | None = None,
     that a step that starts or ends on a switch uses the formula of the interval it covers (the
     value at the switch instant itself has no weight in the solution). `scale` multiplies all six.
     """
+    tp = t if piece_t is None else piece_t
+    return _uncertainties(t, x, case, case2_piece(tp) if case == CASE_2 else 0, scale,
+                          math.sin, math.cos)
+
+
+def case2_piece(tp: float) -> int:
+    """The piece of Case 2 that time tp belongs to: 0 for tp <= 5, 1 for 5 < tp <= 15, 2 after."""
+    return 0 if tp <= 5.0 else (1 if tp <= 15.0 else 2)
+
+
+def _uncertainties(t, x, case: int, piece: int, scale, sin, cos) -> tuple:
+    """`uncertainties` in the piece `piece` of Case 2 (case2_piece), with the sine and cosine
+    given (math's, or cdv_autodiff's to trace the formulas)."""
     if scale != 1.0:
-        return tuple(scale * v for v in uncertainties(t, x, case, piece_t))
+        return tuple(scale * v for v in _uncertainties(t, x, case, piece, 1.0, sin, cos))
     if case == CASE_NONE:
         return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     if case == CASE_1:
-        df = 0.01 * math.cos(t)
-        return (math.sin(0.5 * t) + 1.0, 1.5 * math.sin(t) + 1.0, 3.0 * math.sin(2.0 * t) + 3.0,
+        df = 0.01 * cos(t)
+        return (sin(0.5 * t) + 1.0, 1.5 * sin(t) + 1.0, 3.0 * sin(2.0 * t) + 3.0,
                 df, df, df)
     if case == CASE_2:
         v2, v4, v6 = x[1], x[3], x[5]
-        tp = t if piece_t is None else piece_t
-        if tp <= 5.0:
-            s, c = math.sin(t), 0.01 * math.cos(t)
+        if piece == 0:
+            s, c = sin(t), 0.01 * cos(t)
             return (v2 * s, v4 * s, v6 * s, v2 * c, v4 * c, v6 * c)
-        if tp <= 15.0:
-            s2, c2 = 1.5 * math.sin(2.0 * t), 0.01 * math.cos(2.0 * t)
+        if piece == 1:
+            s2, c2 = 1.5 * sin(2.0 * t), 0.01 * cos(2.0 * t)
             return (v2 * v2 * s2 + 0.1, v4 * v4 * s2 + 0.1, v6 * v6 * s2 + 0.1,
                     v2 * v2 * c2 + 0.1, v4 * v4 * c2 + 0.1, v6 * v6 * c2 + 0.1)
-        s, c = 2.0 * math.sin(t), 0.01 * math.cos(t)
+        s, c = 2.0 * sin(t), 0.01 * cos(t)
         return (v2 * s, v4 * s, v6 * s, v2 * c, v4 * c, v6 * c)
     raise ValueError(f"uncertainty_case = {case} is not 0, 1 or 2")
 
@@ -250,21 +262,68 @@ def rk4_step(t: float, x: State, tau_s: float, h: float, p: PlantParams, case: i
     step's end time as the caller computes it (default t + h): the last stage is evaluated
     exactly there, so a step ending on a piece boundary of Case 2 (t = 5, 15 s) stays in the
     piece it belongs to."""
-    return _rk4(accelerations_function(p), t, x, tau_s, h, p, case, t_next)
+    return _rk4(t, x, tau_s, h, p, case, t_next)
 
 
-def _rk4(acc, t, x, tau_s, h, p, case, t_next=None):
-    """rk4_step with `acc` = accelerations_function(p) (the stages unrolled: this is the
-    plant's hot loop)."""
+def _rk4(t, x, tau_s, h, p, case, t_next=None):
+    """rk4_step: the whole step compiled to straight-line code (`step_function`; this is the
+    plant's hot loop), or, where it cannot be traced, `rk4_stages` on floats."""
     t_next = t + h if t_next is None else t_next
     tm = t + 0.5 * h  # every stage uses the Case 2 piece of the step's interior
+    piece = case2_piece(tm) if case == CASE_2 else 0
+    fn = step_function(p, case, piece)
+    if fn is not None:
+        x0, x1, x2, x3, x4, x5 = x
+        return list(fn((x0, x1, x2, x3, x4, x5, tau_s, t, tm, t_next, h)))
+    # not traceable (slack cables: a branch on the state): the same formulas on floats
+    return rk4_stages(_plant_f(p, case, piece, tau_s, math.sin, math.cos), x, h, t, tm, t_next)
+
+
+def _plant_f(p, case, piece, tau_s, sin, cos):
+    """x' = f(t, y) of the plant for `rk4_stages` (eq. 4, with the uncertainties of the case
+    in the given piece), on floats or on traced values."""
     scale = p.disturbance_scale
 
     def f(ts, y):
-        a2, a4, a6 = acc([y[0], y[1], y[2], y[3], y[4], y[5], tau_s])
-        d2, d4, d6, df2, df4, df6 = uncertainties(ts, y, case, tm, scale)
+        a2, a4, a6 = nominal_accelerations(y, tau_s, p)
+        d2, d4, d6, df2, df4, df6 = _uncertainties(ts, y, case, piece, scale, sin, cos)
         return (y[1], a2 + df2 + d2, y[3], a4 + df4 + d4, y[5], a6 + df6 + d6)
-    return rk4_stages(f, x, h, t, tm, t_next)
+    return f
+
+
+def compile_rk4(make_f, extra: Sequence[str], fname: str):
+    """`rk4_stages` of x' = f(t, y) compiled to straight-line code by cdv_autodiff (the same
+    operations, so the same values bit for bit): make_f(*extra leaves) -> f; the compiled
+    function takes (x1..x6, *extra, t0, tm, t1, h) and returns the state after the step.
+    Raises TypeError when f cannot be traced (a branch on the state)."""
+    tape = ad.Tape()
+    xs = [tape.leaf(f"x{i}") for i in range(1, 7)]
+    ex = [tape.leaf(name) for name in extra]
+    t0, tm, t1, h = (tape.leaf(name) for name in ("t0", "tm", "t1", "h"))
+    out = rk4_stages(make_f(*ex), xs, h, t0, tm, t1)
+    return ad.compile_function(tape, xs + ex + [t0, tm, t1, h], out, fname=fname)
+
+
+_STEPS: dict = {}
+
+
+def step_function(p: PlantParams, case: int, piece: int = 0):
+    """The plant's RK4 step (`rk4_stages` of `rhs` in Case 2's piece `piece`) for parameters p,
+    compiled (`compile_rk4`, traced once per parameter set, case and piece): fn((x1..x6,
+    tau_s, t0, tm, t1, h)) -> x after the step; None where it cannot be traced (slack cables)."""
+    key = (id(p), case, piece)
+    entry = _STEPS.get(key)
+    if entry is not None and entry[0] is p:
+        return entry[1]
+    try:
+        fn = compile_rk4(lambda tau_s: _plant_f(p, case, piece, tau_s, ad.sin, ad.cos),
+                         ("tau_s",), "plant_rk4")
+    except TypeError:
+        fn = None
+    if len(_STEPS) > 64:
+        _STEPS.clear()
+    _STEPS[key] = (p, fn)   # p held: its id is not reused while the entry lives
+    return fn
 
 
 def rk4_stages(f, x, h: float, t0: float, tm: float, t1: float) -> list[float]:
@@ -320,7 +379,6 @@ def advance(t: float, x: State, tau: float, dt: float, p: PlantParams, case: int
     the step as the master counts time (t0 + (k+1)*h), used for the last stage instead of the
     rounded t + dt. Raises FloatingPointError naming the time if the state turns non-finite."""
     tau_s = saturate(tau, p.tau_max)
-    acc = accelerations_function(p)
     m = substeps(dt, h_internal)
     h = dt / m
     xs = x
@@ -328,7 +386,7 @@ def advance(t: float, x: State, tau: float, dt: float, p: PlantParams, case: int
         tj = t + j * h
         t_next = (t + dt if t_end is None else t_end) if j == m - 1 else t + (j + 1) * h
         try:
-            xs = _rk4(acc, tj, xs, tau_s, h, p, case, t_next)
+            xs = _rk4(tj, xs, tau_s, h, p, case, t_next)
         except OverflowError:
             xs = [math.inf]
         if not math.isfinite(sum(xs)):   # one check: inf and nan propagate through the sum
