@@ -76,6 +76,35 @@ class CdvSlave(common.CdvSlaveCore, Fmi2Slave):
     #: DefaultExperiment of every FMU: the paper's 20 s at the 1 ms communication step
     default_experiment = DefaultExperiment(start_time=0.0, stop_time=20.0, step_size=0.001)
 
+    # fmi2GetReal / fmi2SetReal: pythonfmu's get_real and set_real look each variable up and
+    # test its class per value; here the getters and setters of the Real variables are
+    # gathered once (on the first call: every variable is registered in __init__). A value
+    # reference that is not a Real goes to pythonfmu's method, which raises its TypeError.
+    _real_getters = None
+    _real_setters = None
+
+    def get_real(self, vrs):
+        g = self._real_getters
+        if g is None:
+            g = self._real_getters = {vr: v.getter for vr, v in self.vars.items()
+                                      if isinstance(v, Real)}
+        try:
+            return [float(g[vr]()) for vr in vrs]
+        except KeyError:
+            return super().get_real(vrs)
+
+    def set_real(self, vrs, values):
+        st = self._real_setters
+        if st is None:
+            st = self._real_setters = {vr: v.setter for vr, v in self.vars.items()
+                                       if isinstance(v, Real)}
+        for vr, value in zip(vrs, values):
+            f = st.get(vr)
+            if f is None:
+                super().set_real([vr], [value])
+            else:
+                f(value)
+
     def to_xml(self, model_options=dict()):
         root = super().to_xml(model_options)
         cosim = root.find("CoSimulation")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import io
 import math
+import operator
 import pickle
 import re
 import sys
@@ -264,6 +265,9 @@ class CdvSlaveCore:
         self.time = 0.0
         #: True after a successful exitInitializationMode (or a restored initialized state)
         self._fmi_initialized = False
+        #: the inputs' values in one call (operator.attrgetter, made at the first doStep)
+        self._get_inputs = None
+        self._n_got = 0
 
     # --- declarations -------------------------------------------------------------------
     def _unit(self, name: str, unit: str | None) -> None:
@@ -335,7 +339,14 @@ class CdvSlaveCore:
                      f"step failed ({self._failure})", self.FMI.Status.error)
             return False
         try:
-            values = [getattr(self, name) for name in self._inputs]
+            get = self._get_inputs
+            if get is None or self._n_got != len(self._inputs):
+                get = self._get_inputs = (operator.attrgetter(*self._inputs) if self._inputs
+                                          else (lambda obj: ()))
+                self._n_got = len(self._inputs)
+            values = get(self)
+            if len(self._inputs) == 1:
+                values = (values,)
             if not math.isfinite(sum(values)):   # one check; then name the input
                 for name, v in zip(self._inputs, values):
                     if not math.isfinite(v):

@@ -17,6 +17,10 @@ from .errors import UsageError
 
 #: modules of cdvsim.master that provide subcommands
 COMMAND_MODULES = ("run_cmd", "reproduce", "analyze", "bench", "sweep", "robustness", "export")
+#: the subcommand each of them registers (`main` imports only the module of the command given:
+#: importing all of them, Dask's and matplotlib's users among them, cost 0.1-0.2 s per process)
+COMMAND_OF = {"run_cmd": "run", "reproduce": "reproduce", "analyze": "analyze", "bench": "bench",
+              "sweep": "sweep", "robustness": "robustness", "export": "export"}
 
 
 def _cmd_build(args) -> int:
@@ -54,17 +58,23 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def make_parser() -> argparse.ArgumentParser:
+def make_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every subcommand, or, for a known `command`, of that one only (the
+    others' modules are not imported)."""
     parser = _Parser(prog="cdvsim", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    _register_build(sub)
+    known = command == "build" or command in COMMAND_OF.values()
+    if not known or command == "build":
+        _register_build(sub)
     for name in COMMAND_MODULES:
-        importlib.import_module(f"{__package__}.{name}").register(sub)
+        if not known or COMMAND_OF[name] == command:
+            importlib.import_module(f"{__package__}.{name}").register(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = make_parser()
+    given = list(argv if argv is not None else sys.argv[1:])
+    parser = make_parser(given[0] if given and not given[0].startswith("-") else None)
     try:
         args = parser.parse_args(argv)
     except SystemExit as stop:  # --help, or a one-line usage error (status 2)
