@@ -73,6 +73,12 @@ def _dot(a, b) -> float:
 
 
 def _mm(a: Mat, b: Mat) -> Mat:
+    if len(b) == 3 and len(b[0]) == 3:
+        # 3 x 3 unrolled (the Riccati solver's hot loop): the same sums as _dot, from 0.0
+        # left to right
+        (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = b
+        return [[0.0 + r0 * b00 + r1 * b10 + r2 * b20, 0.0 + r0 * b01 + r1 * b11 + r2 * b21,
+                 0.0 + r0 * b02 + r1 * b12 + r2 * b22] for r0, r1, r2 in a]
     cols = list(zip(*b))
     return [[_dot(row, col) for col in cols] for row in a]
 
@@ -361,14 +367,19 @@ class StateEstimator:
         x = list(self.x)
         d = list(self.d)
         dd = list(self.dd)
-        for j, (ip, iv) in enumerate(AXES):
-            ep = y[ip] - self.x[ip]
-            ev = y[iv] - self.x[iv]
+        xp = self.x
+        order2 = self.order == 2
+        # the axes (AXES) unrolled: (x1, x2, d2), (x3, x4, d4), (x5, x6, d6)
+        for j, ip in ((0, 0), (1, 2), (2, 4)):
+            iv = ip + 1
+            ep = y[ip] - xp[ip]
+            ev = y[iv] - xp[iv]
             K = self.K[j]
-            x[ip] += K[0][0] * ep + K[0][1] * ev
-            x[iv] += K[1][0] * ep + K[1][1] * ev
-            d[j] += K[2][0] * ep + K[2][1] * ev
-            if self.order == 2:
+            k0, k1, k2 = K[0], K[1], K[2]
+            x[ip] += k0[0] * ep + k0[1] * ev
+            x[iv] += k1[0] * ep + k1[1] * ev
+            d[j] += k2[0] * ep + k2[1] * ev
+            if order2:
                 dd[j] += K[3][0] * ep + K[3][1] * ev
         return x, d, dd
 
@@ -416,15 +427,16 @@ class StateEstimator:
         its own units (x / scale)."""
         m_now = [(b - a) / c for a, b, c in zip(x_post, x_prior, self.scale)]
         y = [float(v) for v in y]
-        if self._y_prev is not None:
-            e1 = [a - b - c for a, b, c in zip(y, self._y_prev, self._m_prev)]
-            if self._e1_prev is not None:
+        y_prev = self._y_prev
+        if y_prev is not None:
+            e1 = [a - b - c for a, b, c in zip(y, y_prev, self._m_prev)]
+            e1_prev = self._e1_prev
+            if e1_prev is not None:
                 g = dt / self.window
                 g = 1.0 if g > 1.0 else g
                 ms = self.ms
-                for c in range(6):
-                    e = e1[c] - self._e1_prev[c]
-                    ms[c] += g * (e * e - ms[c])
+                # ms_c += g (e^2 - ms_c), e = e1_c - e1_prev_c, for the six channels
+                ms[:] = [m + g * ((a - b) * (a - b) - m) for m, a, b in zip(ms, e1, e1_prev)]
             self._e1_prev = e1
         self._y_prev = y
         self._m_prev = m_now
