@@ -163,8 +163,9 @@ def _tmp_root() -> Path:
 
 
 def load_fmu(path: str | Path):
-    """(model description, unzip dir) of an FMU, extracted once per process and file version."""
-    from fmpy import extract, read_model_description
+    """(model description, unzip dir) of an FMU, extracted once per process and file version
+    (see `_extract`)."""
+    from fmpy import read_model_description
 
     path = Path(path).resolve()
     key = (str(path), path.stat().st_mtime)
@@ -172,10 +173,79 @@ def load_fmu(path: str | Path):
         md = read_model_description(str(path))
         if md.coSimulation is None:
             raise ValueError(f"{path}: not a co-simulation FMU")
-        unzip = extract(str(path), unzipdir=tempfile.mkdtemp(prefix=path.stem + "_",
-                                                               dir=_tmp_root()))
-        _EXTRACTED[key] = (md, unzip)
+        _EXTRACTED[key] = (md, _extract(path))
     return _EXTRACTED[key]
+
+
+#: where the project's own FMUs (those in the build folder) are kept extracted between
+#: processes, beside them: <build folder>/EXTRACTED_DIR/<name>-<mtime_ns>-<size>/
+EXTRACTED_DIR = ".extracted"
+#: an extraction of an older build of an FMU is removed once it is this old (s): a process
+#: started before the rebuild may still be using it
+STALE_AFTER_S = 600.0
+
+
+def _extract(path: Path) -> str:
+    """The FMU's unzip folder. Other FMUs: a temporary folder of this process. The project's
+    FMUs in the build folder: a folder that lasts (one per build of the FMU, shared by every
+    process), with the Python modules of its resources compiled to bytecode once, so that a
+    process does not unzip and compile them again (30-50 ms per `cdvsim run`; the FMU's
+    Python cannot write its own bytecode when the environment sets PYTHONDONTWRITEBYTECODE).
+    Filled in a temporary folder and renamed into place: concurrent processes (a sweep's
+    workers) each find it complete or make their own."""
+    from fmpy import extract
+
+    root = _lasting_root(path)
+    if root is None:
+        return extract(str(path), unzipdir=tempfile.mkdtemp(prefix=path.stem + "_",
+                                                            dir=_tmp_root()))
+    st = path.stat()
+    final = root / f"{path.stem}-{st.st_mtime_ns}-{st.st_size}"
+    if not (final / "modelDescription.xml").is_file():
+        import compileall
+        import os
+
+        root.mkdir(parents=True, exist_ok=True)
+        tmp = tempfile.mkdtemp(prefix=f".{path.stem}-", dir=root)
+        try:
+            extract(str(path), unzipdir=tmp)
+            resources = Path(tmp) / "resources"
+            if resources.is_dir():
+                compileall.compile_dir(str(resources), quiet=2)
+            os.rename(tmp, final)
+        except OSError:
+            if not (final / "modelDescription.xml").is_file():
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
+            shutil.rmtree(tmp, ignore_errors=True)   # another process was first
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        _prune(root, path.stem, final.name)
+    return str(final)
+
+
+def _lasting_root(path: Path) -> Path | None:
+    """EXTRACTED_DIR of the build folder when `path` is one of the FMUs built there."""
+    from . import build
+    try:
+        if path.parent == build.default_build_dir().resolve() and path.stem in build.FMU_SOURCES:
+            return path.parent / EXTRACTED_DIR
+    except OSError:
+        pass
+    return None
+
+
+def _prune(root: Path, stem: str, keep: str) -> None:
+    """Remove the extractions of older builds of `stem` (older than STALE_AFTER_S)."""
+    import time
+    now = time.time()
+    for d in root.glob(f"{stem}-*"):
+        try:
+            if d.name != keep and now - d.stat().st_mtime > STALE_AFTER_S:
+                shutil.rmtree(d, ignore_errors=True)
+        except OSError:
+            pass
 
 
 # --- the fmpy implementation -------------------------------------------------------------
