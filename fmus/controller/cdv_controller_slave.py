@@ -175,6 +175,36 @@ class ControllerSlave(fmi.CdvSlave):
                      f"computed: {err}", Fmi2Status.error)
             return self._cache[name]
 
+    #: fmi2GetReal batches (value references -> output names, () when not all outputs)
+    _batches = None
+
+    def get_real(self, vrs):
+        """fmi2GetReal: a batch of the controller's outputs computed once and read from the
+        cache, as each output's own getter does (the first read computes; if that fails it
+        is logged and every output is read by its getter's rule); other variables as
+        cdv_fmi_base reads them."""
+        key = tuple(vrs)
+        batches = self._batches
+        if batches is None:
+            batches = self._batches = {}
+        names = batches.get(key)
+        if names is None:
+            out = {vr: v.name for vr, v in self.vars.items() if v.name in core.OUTPUT_NAMES}
+            names = tuple(out[vr] for vr in key) if key and all(vr in out for vr in key) else ()
+            if len(batches) < 64:
+                batches[key] = names
+        if not names:
+            return super().get_real(vrs)
+        if self.dirty:
+            first = float(self._value(names[0]))
+            if self.dirty:
+                return [first] + [float(self._value(n) if self.dirty else self._cache[n])
+                                  for n in names[1:]]
+            c = self._cache
+            return [first] + [float(c[n]) for n in names[1:]]
+        c = self._cache
+        return [float(c[n]) for n in names]
+
     def step(self, t: float, dt: float) -> None:
         self._compute(sample=True)
         self.ctrl.advance(t, dt)
