@@ -82,6 +82,7 @@ class CdvSlave(common.CdvSlaveCore, Fmi2Slave):
     # reference that is not a Real goes to pythonfmu's method, which raises its TypeError.
     _real_getters = None
     _real_setters = None
+    _set_batches = None
 
     def get_real(self, vrs):
         g = self._real_getters
@@ -98,6 +99,24 @@ class CdvSlave(common.CdvSlaveCore, Fmi2Slave):
         if st is None:
             st = self._real_setters = {vr: v.setter for vr, v in self.vars.items()
                                        if isinstance(v, Real)}
+        key = tuple(vrs)
+        batches = self._set_batches
+        if batches is None:
+            batches = self._set_batches = {}
+        names = batches.get(key)
+        if names is None:
+            names = [getattr(st.get(vr), "cdv_input", None) for vr in key]
+            names = () if None in names else tuple(names)
+            if len(batches) < 64:
+                batches[key] = names
+        if names:
+            # inputs only (declared with `input`): what each one's setter does, at once
+            for name, value in zip(names, values):
+                setattr(self, name, value)
+            if len(values):
+                self.inputs_fresh = True
+                self.dirty = True
+            return
         for vr, value in zip(vrs, values):
             f = st.get(vr)
             if f is None:

@@ -293,6 +293,7 @@ class CdvSlaveCore:
             setattr(self, name, v)
             self.inputs_fresh = True
             self.dirty = True
+        setter.cdv_input = name   # a batch of inputs is set by name at once (cdv_fmi_base)
         self.register_variable(self.FMI.Real(name, causality=self.FMI.Causality.input, description=description,
                                     setter=setter))
         self._inputs.append(name)
