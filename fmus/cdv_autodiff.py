@@ -405,5 +405,5 @@ def compile_function(tape: Tape, leaves: Sequence[Node], outputs: Sequence,
     fn = ns[fname]
     fn.source = src
     out_ids = [o.k if isinstance(o, Node) else tape.const(o) for o in outputs]
-    fn.n_ops = sum(1 for k in _reachable(tape, out_ids) if tape.ops[k][0] not in ("leaf", "const"))
+    fn.n_ops = len([k for k in _reachable(tape, out_ids) if tape.ops[k][0] not in ("leaf", "const")])
     return fn

@@ -220,9 +220,9 @@ def rhs(t: float, x: State, tau_s: float, p: PlantParams, case: int,
         piece_t: float | None = None) -> list[float]:
     """x' of eq. (4) for the applied (already saturated) winch torque tau_s (N.m); `piece_t` as
     in `uncertainties`."""
-    a2, a4, a6 = nominal_accelerations(x, tau_s, p)
-    d2, d4, d6, df2, df4, df6 = uncertainties(t, x, case, piece_t, p.disturbance_scale)
-    return [x[1], a2 + df2 + d2, x[3], a4 + df4 + d4, x[5], a6 + df6 + d6]
+    tp = t if piece_t is None else piece_t
+    piece = case2_piece(tp) if case == CASE_2 else 0
+    return list(_plant_f(p, case, piece, tau_s, math.sin, math.cos)(t, x))
 
 
 def slack_deformation(k1: float, k2: float, T0: float) -> float:
