@@ -196,9 +196,18 @@ def _extract(path: Path) -> str:
     from fmpy import extract
 
     root = _lasting_root(path)
-    if root is None:
-        return extract(str(path), unzipdir=tempfile.mkdtemp(prefix=path.stem + "_",
-                                                            dir=_tmp_root()))
+    if root is not None:
+        try:
+            return _extract_lasting(path, root)
+        except OSError:   # e.g. a read-only build folder: this process's own copy
+            pass
+    return extract(str(path), unzipdir=tempfile.mkdtemp(prefix=path.stem + "_",
+                                                        dir=_tmp_root()))
+
+
+def _extract_lasting(path: Path, root: Path) -> str:
+    from fmpy import extract
+
     st = path.stat()
     final = root / f"{path.stem}-{st.st_mtime_ns}-{st.st_size}"
     if not (final / "modelDescription.xml").is_file():
@@ -237,10 +246,12 @@ def _lasting_root(path: Path) -> Path | None:
 
 
 def _prune(root: Path, stem: str, keep: str) -> None:
-    """Remove the extractions of older builds of `stem` (older than STALE_AFTER_S)."""
+    """Remove the extractions of older builds of `stem`, and the partial ones a killed process
+    left, once older than STALE_AFTER_S."""
+    import itertools
     import time
     now = time.time()
-    for d in root.glob(f"{stem}-*"):
+    for d in itertools.chain(root.glob(f"{stem}-*"), root.glob(f".{stem}-*")):
         try:
             if d.name != keep and now - d.stat().st_mtime > STALE_AFTER_S:
                 shutil.rmtree(d, ignore_errors=True)
