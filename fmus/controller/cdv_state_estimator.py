@@ -367,19 +367,14 @@ class StateEstimator:
         x = list(self.x)
         d = list(self.d)
         dd = list(self.dd)
-        xp = self.x
-        order2 = self.order == 2
-        # the axes (AXES) unrolled: (x1, x2, d2), (x3, x4, d4), (x5, x6, d6)
-        for j, ip in ((0, 0), (1, 2), (2, 4)):
-            iv = ip + 1
-            ep = y[ip] - xp[ip]
-            ev = y[iv] - xp[iv]
+        for j, (ip, iv) in enumerate(AXES):
+            ep = y[ip] - self.x[ip]
+            ev = y[iv] - self.x[iv]
             K = self.K[j]
-            k0, k1, k2 = K[0], K[1], K[2]
-            x[ip] += k0[0] * ep + k0[1] * ev
-            x[iv] += k1[0] * ep + k1[1] * ev
-            d[j] += k2[0] * ep + k2[1] * ev
-            if order2:
+            x[ip] += K[0][0] * ep + K[0][1] * ev
+            x[iv] += K[1][0] * ep + K[1][1] * ev
+            d[j] += K[2][0] * ep + K[2][1] * ev
+            if self.order == 2:
                 dd[j] += K[3][0] * ep + K[3][1] * ev
         return x, d, dd
 
