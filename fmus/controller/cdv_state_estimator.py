@@ -341,9 +341,11 @@ class StateEstimator:
         # the last measurement, first difference and predicted increment
         v_p, v_r = 6.0 * self.sigma_pos ** 2, 6.0 * self.sigma_rate ** 2
         self.ms = [v_p, v_r, v_p, v_r, v_p, v_r]
-        self._y_prev: Optional[list] = None
-        self._e1_prev: Optional[list] = None
-        self._m_prev: Optional[list] = None
+        self._y_prev: Optional[list] = None   # per channel: the last FRESH measurement
+        self._e1_prev: Optional[list] = None  # per channel: e1 at the last fresh sample
+        self._m_prev: Optional[list] = None   # the predicted increment of the last step
+        self._m_acc = [0.0] * 6               # predicted increment since the last fresh sample
+        self._n_since = [0] * 6               # steps since the last fresh sample
         self._n_pred = 0
         self._y_last: Optional[list] = None   # the raw measurement of the last sample
         self.hold = [0.0] * 6   # running fraction of samples that repeat the previous one
@@ -413,17 +415,20 @@ class StateEstimator:
         d = [d2 + dt * r2, d4 + dt * r4, d6 + dt * r6]
         if not math.isfinite(x1 + x2 + x3 + x4 + x5 + x6 + d[0] + d[1] + d[2] + r2 + r4 + r6):
             raise FloatingPointError("state estimate turned non-finite")
+        fresh = None
         if y is not None:
             y = [float(v) for v in y]
-            if self._y_last is not None:   # the channels' hold fractions (see adaptive_gains)
+            last = self._y_last
+            if last is not None:   # the channels' hold fractions (see adaptive_gains)
+                fresh = [a != b for a, b in zip(y, last)]
                 g = dt / self.window
                 g = 1.0 if g > 1.0 else g
                 hold = self.hold
                 for c in range(6):
-                    hold[c] += g * ((1.0 if y[c] == self._y_last[c] else 0.0) - hold[c])
+                    hold[c] += g * ((0.0 if fresh[c] else 1.0) - hold[c])
             self._y_last = y
         if self.adaptive and y is not None:
-            self._observe_noise(y, x_post, x, dt)
+            self._observe_noise(y, x_post, x, dt, fresh)
         self.x = x
         self.d = d
         self.dd = list(dd)
@@ -439,23 +444,37 @@ class StateEstimator:
         else:
             self.K = self.gains(dt)
 
-    def _observe_noise(self, y, x_post, x_prior, dt) -> None:
+    def _observe_noise(self, y, x_post, x_prior, dt, fresh=None) -> None:
         """One sample of the noise monitor (see the module docstring); y the measurement in
-        its own units (x / scale)."""
+        its own units (x / scale). A channel is measured at its fresh samples only (`fresh`:
+        which channels changed since the last step; None: all): e1 = y - y_at_last_fresh -
+        the model's increment since then, e the change of e1 between fresh samples, weighted
+        by the time between them (for a channel fresh every step this is the per-step
+        second difference)."""
         m_now = [(b - a) / c for a, b, c in zip(x_post, x_prior, self.scale)]
-        y = [float(v) for v in y]
         y_prev = self._y_prev
-        if y_prev is not None:
-            e1 = [a - b - c for a, b, c in zip(y, y_prev, self._m_prev)]
-            e1_prev = self._e1_prev
-            if e1_prev is not None:
-                g = dt / self.window
+        if y_prev is None:
+            self._y_prev = list(y)
+            self._m_prev = m_now
+            return
+        acc, n_since, e1_prev, ms = self._m_acc, self._n_since, self._e1_prev, self.ms
+        if e1_prev is None:
+            e1_prev = self._e1_prev = [None] * 6
+        for c in range(6):
+            acc[c] += self._m_prev[c]
+            n_since[c] += 1
+            if fresh is not None and not fresh[c]:
+                continue
+            e1 = y[c] - y_prev[c] - acc[c]
+            if e1_prev[c] is not None:
+                g = n_since[c] * dt / self.window
                 g = 1.0 if g > 1.0 else g
-                ms = self.ms
-                # ms_c += g (e^2 - ms_c), e = e1_c - e1_prev_c, for the six channels
-                ms[:] = [m + g * ((a - b) * (a - b) - m) for m, a, b in zip(ms, e1, e1_prev)]
-            self._e1_prev = e1
-        self._y_prev = y
+                e = e1 - e1_prev[c]
+                ms[c] += g * (e * e - ms[c])
+            e1_prev[c] = e1
+            y_prev[c] = y[c]
+            acc[c] = 0.0
+            n_since[c] = 0
         self._m_prev = m_now
 
     def adaptive_gains(self, dt: float) -> list:
@@ -469,14 +488,20 @@ class StateEstimator:
             if tab is None:
                 tab = tabs[q] = gain_table(dt, self.q_acc, q, self.order)
             cp, cv = c[2 * j], c[2 * j + 1]
-            # a channel that holds its value (fresh in a fraction 1 - h of the samples, a
-            # slower sensor) counts with its variance / (1 - h)^2: a 10 Hz sensor read at
-            # 1 kHz (h = 0.99) weighs 1e-4 of a fresh one, since its value is up to a sample
-            # period old; the axis leans on its other channel
-            fp = 1.0 - self.hold[2 * j]
-            fv = 1.0 - self.hold[2 * j + 1]
-            fp = 1e-3 if fp < 1e-3 else fp
-            fv = 1e-3 if fv < 1e-3 else fv
+            # sensors slower than the controller: a channel fresh in a fraction 1 - h of the
+            # samples has a period of N = 1 / (1 - h) steps. The axis is corrected at its
+            # channels' fresh samples, with the steady-state gain of the faster channel's
+            # period N_f (a 100 Hz suite read at 1 kHz: the gain of a 10 ms filter, applied
+            # every 10th step); the slower channel counts with its variance * (N / N_f)^2
+            # (a 10 Hz DVL beside a 1 kHz position: 1e4, since its value is up to a period
+            # old; the axis leans on the faster channel)
+            Np = 1.0 / max(1e-3, 1.0 - self.hold[2 * j])
+            Nv = 1.0 / max(1e-3, 1.0 - self.hold[2 * j + 1])
+            Nf = Np if Np < Nv else Nv
+            n_eff = int(Nf + 0.5)
+            if n_eff > 1:
+                tab = gain_table(dt * n_eff, self.q_acc, q, self.order)
+            fp, fv = Nf / Np, Nf / Nv
             out.append(interpolated_gain(tab, cp * cp * ms[2 * j] / 6.0 / (fp * fp),
                                          cv * cv * ms[2 * j + 1] / 6.0 / (fv * fv)))
         return out
