@@ -90,11 +90,12 @@ def _held_run(period_steps, bias=0.0, t_end=3.0):
 def test_a_held_channel_is_recognised_and_down_weighted():
     """A 10 Hz velocity sensor (held for 100 samples) with a 5 cm/s bias: the estimator
     measures its hold fraction (0.99) and leans on the position channel, so the velocity
-    estimate does not follow the stale, biased value (max error 5e-3 m/s, measured 3.1e-3;
+    estimate does not follow the stale, biased value (max error 1e-2 m/s, measured 7.5e-3:
+    its noise is measured at its own samples, so an exact but slow channel keeps some weight;
     the same channel fresh every sample pulls it to the bias: 5.0e-2)."""
     err_held, est = _held_run(100, bias=0.05)
     assert est.hold[1] > 0.95 and max(est.hold[c] for c in (0, 2, 3, 4, 5)) < 0.05
-    assert err_held < 5e-3
+    assert err_held < 1e-2
     err_fresh, est_f = _held_run(1, bias=0.05)
     assert est_f.hold[1] < 0.05
     assert err_fresh > 4 * err_held       # the fresh, biased channel is trusted (and wrong)
@@ -121,6 +122,50 @@ def test_a_repeated_value_is_not_a_new_measurement():
         xs[ip] += est.K[j][0][0] * ep[ip] + est.K[j][0][1] * e_v
     assert a[0][0] == pytest.approx(xs[0], rel=1e-15, abs=1e-18)
     assert a[0][4] == pytest.approx(xs[4], rel=1e-15, abs=1e-18)
+
+
+def test_the_noise_monitor_measures_a_slow_channel_at_its_own_samples():
+    """White noise of 1e-3 on a velocity channel sampled every 10 steps and held: the level
+    measured at the fresh samples (with the model's increment over the 10 steps) is the
+    noise's within 25 %, not the held signal's near-zero second differences."""
+    v = cc.preset_values("IBTSMC", "tuned")
+    p = pm.PlantParams()
+    est = se.StateEstimator(p, v["est_sigma_pos"], v["est_sigma_rate"], v["est_q_acc"],
+                            (v["est_q2"], v["est_q4"], v["est_q6"]), adaptive=True,
+                            window=v["est_noise_window"])
+    rng = np.random.default_rng(5)
+    x = [0.0] * 6
+    est.reset(x)
+    held, levels = 0.0, []
+    for k in range(4000):
+        t = k * H
+        y = list(np.asarray(x) + 1e-4 * rng.standard_normal(6))
+        if k % 10 == 0:
+            held = x[1] + 1e-3 * rng.standard_normal()
+        y[1] = held
+        est.predict(est.correct(y), 100.0 * math.sin(3.0 * t), H, y=y)
+        x = pm.advance(t, x, 100.0 * math.sin(3.0 * t), H, p, 1)
+        if t >= 1.0:
+            levels.append(est.noise_sigma()[1])
+    assert abs(np.mean(levels) / 1e-3 - 1.0) < 0.25
+
+
+@pytest.mark.parametrize("case,bound", [(1, 0.01), (2, 0.02)])
+def test_a_100_hz_sensor_suite_on_a_short_horizon(case, bound):
+    """Every channel sampled at 100 Hz (held 10 ms) with the row-2 noise: the axis gains are
+    those of a 10 ms filter at the fresh samples (before: diverged in both cases). Over
+    [5, 6] s (Case 2: the middle piece; measured 0.70 / 0.55 cm; over [10, 20] s 0.33 / 2.95
+    cm, docs/robustness.md)."""
+    sets = [f"sensors.sample_period{i}=0.01" for i in range(1, 7)]
+    prep = run_cmd.shorten(run_cmd.prepare(f"case{case}_sensors", None, None, sets), 6.0)
+    res = run_cmd.execute(prep)
+    assert res.status == "ok"
+    col = {c: i for i, c in enumerate(res.columns)}
+    t = np.asarray(res.times)
+    rows = np.asarray(res.rows, dtype=float)
+    ref = np.array([cc.reference(tk, case)[0] for tk in t])
+    m = t >= 5.0 - 1e-9
+    assert np.max(np.abs(rows[m, col["plant.x1"]] - ref[m])) < bound
 
 
 # --- the guide wheel's zero dynamics ------------------------------------------------------
