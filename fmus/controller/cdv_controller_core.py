@@ -120,10 +120,11 @@ _TUNED_COMMON = {
     # the angles scaled by an online estimate of R_true / R (a radius off by 20 % made the
     # known model's cable deformations wrong by metres: divergence under mismatch)
     "est_adaptive": True, "est_do_rate": True, "est_radius": True,
-    # q2 = 0.01 on the vehicle's axis: with a velocity sensor slower than the controller
-    # (the realistic suite's 10 Hz DVL, down-weighted as held) the filter takes x2 from the
-    # position alone, where q2 = 0.05 puts d2's bandwidth at ~41 1/s and the torque noise at
-    # 280-340 N.m RMS; 0.01: 53 N.m, at +0.4 cm of the Case 2 noise row (docs/robustness.md)
+    # q2 = 0.01 on the vehicle's axis (0.05 before): sensors slower than the controller
+    # leave the vehicle's axis to fewer or older samples, and 0.05 made the torque noise
+    # 141 / 149 N.m RMS behind a 100 Hz suite with the row-2 noise (0.01: 97 / 120 N.m) and
+    # 280-340 N.m in realistic Case 1 before the estimator handled slow channels; the price:
+    # the Case 2 noise row 1.74 cm instead of 1.34 (docs/reproduction.md, "Second round")
     "est_q2": 0.01, "est_q4": 0.05, "est_q6": 0.05,
 }
 TUNED_DEVIATIONS: dict[str, dict] = {
