@@ -211,12 +211,16 @@ class GainTable:
 
 def gain_table(dt: float, q_acc: float, q_dist: float, order: int = 1) -> GainTable:
     """The GainTable of (dt, q_acc, q_dist, order), one per process."""
-    key = (round(dt, 12), q_acc, q_dist, order, GRID_POS, GRID_RATE)
+    # the table of the rounded step: steps that differ in their last bits (a host's float
+    # time grid) share it, and its gains must not depend on which of them came first in the
+    # process (every FMU instance of a process shares this cache)
+    dt_key = round(dt, 12)
+    key = (dt_key, q_acc, q_dist, order, GRID_POS, GRID_RATE)
     tab = _TABLE_CACHE.get(key)
     if tab is None:
         if len(_TABLE_CACHE) > 16:
             _TABLE_CACHE.clear()
-        tab = _TABLE_CACHE[key] = GainTable(dt, q_acc, q_dist, order)
+        tab = _TABLE_CACHE[key] = GainTable(dt_key, q_acc, q_dist, order)
     return tab
 
 
@@ -321,8 +325,8 @@ class StateEstimator:
         """[K_axis] for sample time dt and the design noise (cached per process)."""
         key = (round(dt, 12), self.sigma_pos, self.sigma_rate, self.q_acc, self.q_dist, self.order)
         K = _GAIN_CACHE.get(key)
-        if K is None:
-            K = [kalman_gain(dt, self.sigma_pos, self.sigma_rate, self.q_acc, q, self.order)
+        if K is None:   # (the rounded step, as gain_table)
+            K = [kalman_gain(key[0], self.sigma_pos, self.sigma_rate, self.q_acc, q, self.order)
                  for q in self.q_dist]
             if len(_GAIN_CACHE) > 64:
                 _GAIN_CACHE.clear()
