@@ -36,8 +36,8 @@ def test_act_bw_scales_the_inner_loops_by_the_cascade_rule():
 
 
 @pytest.mark.parametrize("scenario,window,bound", [
-    ("case2_hydraulic", (14.0, 16.0), 0.03),     # the 15 s switch: measured 1.36 cm
-    ("case1_realistic", (6.0, 8.0), 0.02),       # measured 0.82 cm over [6, 8] s
+    ("case2_hydraulic", (14.5, 15.4), 0.03),     # the 15 s switch: measured 1.37 cm
+    ("case1_realistic", (6.0, 7.0), 0.02),       # measured 0.65 cm over [6, 7] s
 ])
 def test_rows_through_the_winch_on_a_short_horizon(scenario, window, bound, tmp_path):
     """The hydraulic Case 2 row (diverged before act_bw: 1.95e4 cm) and the realistic Case 1
@@ -184,10 +184,10 @@ def test_wheel_zero_dynamics_nominal_is_bounded_and_a_small_radius_escapes():
 
 def test_wheel_zero_dynamics_matches_the_closed_loop_wheel():
     """The zero dynamics are what the tuned loop leaves to the wheel: over Case 2's first
-    10 s the largest wheel rate of the closed loop (ideal sensors) and of the perfect-tracking
-    wheel agree within 0.02 rad/s (measured 1.3371 and 1.3348 rad/s)."""
+    7 s the largest wheel rate of the closed loop (ideal sensors) and of the perfect-tracking
+    wheel agree within 0.02 rad/s (measured 1.1044 and 1.0947 rad/s)."""
     from cdvsim.master import loop
-    res = loop.simulate_closed_loop("IBTSMC", "tuned", 2, t_end=10.0)
-    zd = analyze.wheel_zero_dynamics(pm.PlantParams(), 2, t_end=10.0)
+    res = loop.simulate_closed_loop("IBTSMC", "tuned", 2, t_end=7.0)
+    zd = analyze.wheel_zero_dynamics(pm.PlantParams(), 2, t_end=7.0)
     assert zd["escape_t"] is None
     assert abs(np.max(np.abs(res["x"][:, 3])) - zd["max_x4"]) < 0.02

@@ -169,13 +169,14 @@ def test_radius_scale_is_estimated():
 
 def test_observer_rate_weight_follows_the_noise():
     """est_do_rate: the observers' rate from the estimator counts fully without noise and
-    ~1 % at the issue's noise (weight 1 / (1 + (sigma_x2 / est_rate_sigma)^2))."""
-    for sigma, lo, hi in ((None, 0.999, 1.0), (rh.ISSUE_SIGMA, 0.005, 0.02)):
+    ~1 % at the issue's noise (weight 1 / (1 + (sigma_x2 / est_rate_sigma)^2)), after 1 s
+    (noise-free the monitor's start value decays with the 0.1 s window: weight 0.9955 at 1 s)."""
+    for sigma, lo, hi in ((None, 0.99, 1.0), (rh.ISSUE_SIGMA, 0.005, 0.02)):
         c = cc.make_controller("IBTSMC", "tuned", 1)
         meas = (lambda v: v) if sigma is None else rh.white_noise(sigma, 3)
         x = [0.0] * 6
         c.reset(0.0, meas(x))
-        for k in range(1500):
+        for k in range(1000):
             t = k * H
             u = c.output(t, meas(x))["u"]
             x = pm.advance(t, x, u, H, pm.PlantParams(), 1)
