@@ -94,21 +94,34 @@ class CdvSlave(common.CdvSlaveCore, Fmi2Slave):
         except KeyError:
             return super().get_real(vrs)
 
+    def batch_plan(self, attr: str, vrs, build):
+        """The plan of a batch of value references (what a get or set of exactly these
+        references does), built by build(key) on the batch's first call and kept in the
+        instance's dict `attr` (at most 64 batches: a master uses a few)."""
+        key = tuple(vrs)
+        batches = getattr(self, attr)
+        if batches is None:
+            batches = {}
+            setattr(self, attr, batches)
+        plan = batches.get(key)
+        if plan is None:
+            plan = build(key)
+            if len(batches) < 64:
+                batches[key] = plan
+        return plan
+
+    def _set_plan(self, key):
+        """The names of the inputs of a set batch, () when one is not an input."""
+        st = self._real_setters
+        names = [getattr(st.get(vr), "cdv_input", None) for vr in key]
+        return () if None in names else tuple(names)
+
     def set_real(self, vrs, values):
         st = self._real_setters
         if st is None:
             st = self._real_setters = {vr: v.setter for vr, v in self.vars.items()
                                        if isinstance(v, Real)}
-        key = tuple(vrs)
-        batches = self._set_batches
-        if batches is None:
-            batches = self._set_batches = {}
-        names = batches.get(key)
-        if names is None:
-            names = [getattr(st.get(vr), "cdv_input", None) for vr in key]
-            names = () if None in names else tuple(names)
-            if len(batches) < 64:
-                batches[key] = names
+        names = self.batch_plan("_set_batches", vrs, self._set_plan)
         if names:
             # inputs only (declared with `input`): what each one's setter does, at once
             for name, value in zip(names, values):

@@ -178,21 +178,17 @@ class ControllerSlave(fmi.CdvSlave):
     #: fmi2GetReal batches (value references -> output names, () when not all outputs)
     _batches = None
 
+    def _get_plan(self, key):
+        """The output names of a get batch, () when one is not an output."""
+        out = {vr: v.name for vr, v in self.vars.items() if v.name in core.OUTPUT_NAMES}
+        return tuple(out[vr] for vr in key) if key and all(vr in out for vr in key) else ()
+
     def get_real(self, vrs):
         """fmi2GetReal: a batch of the controller's outputs computed once and read from the
         cache, as each output's own getter does (the first read computes; if that fails it
         is logged and every output is read by its getter's rule); other variables as
         cdv_fmi_base reads them."""
-        key = tuple(vrs)
-        batches = self._batches
-        if batches is None:
-            batches = self._batches = {}
-        names = batches.get(key)
-        if names is None:
-            out = {vr: v.name for vr, v in self.vars.items() if v.name in core.OUTPUT_NAMES}
-            names = tuple(out[vr] for vr in key) if key and all(vr in out for vr in key) else ()
-            if len(batches) < 64:
-                batches[key] = names
+        names = self.batch_plan("_batches", vrs, self._get_plan)
         if not names:
             return super().get_real(vrs)
         if self.dirty:

@@ -85,24 +85,21 @@ class CableDrivenVehicle(fmi.CdvSlave):
     #: j of _values()), () when the batch has another variable
     _batches = None
 
+    def _get_plan(self, key):
+        """(0, i) state x_i+1 | (1, j) derived value j of _values() per reference of a get
+        batch, () when one is another variable."""
+        where = {name: (0, i) for i, (name, _) in enumerate(STATE_DOC)}
+        where.update({name: (1, j) for j, name in enumerate(
+            ("F1", "F2", "F3") + tuple(n for n, _ in UNCERTAINTY_DOC))})
+        names = {vr: v.name for vr, v in self.vars.items()}
+        return (tuple(where[names[vr]] for vr in key)
+                if key and all(names.get(vr) in where for vr in key) else ())
+
     def get_real(self, vrs):
         """fmi2GetReal: states and derived outputs (tensions, uncertainties) read in one pass,
         the derived ones computed once per communication point (_values); other variables
         (tau_s, parameters) as cdv_fmi_base reads them."""
-        key = tuple(vrs)
-        batches = self._batches
-        if batches is None:
-            batches = self._batches = {}
-        plan = batches.get(key)
-        if plan is None:
-            where = {name: (0, i) for i, (name, _) in enumerate(STATE_DOC)}
-            where.update({name: (1, j) for j, name in enumerate(
-                ("F1", "F2", "F3") + tuple(n for n, _ in UNCERTAINTY_DOC))})
-            names = {vr: v.name for vr, v in self.vars.items()}
-            plan = (tuple(where[names[vr]] for vr in key)
-                    if key and all(names.get(vr) in where for vr in key) else ())
-            if len(batches) < 64:
-                batches[key] = plan
+        plan = self.batch_plan("_batches", vrs, self._get_plan)
         if not plan or not self._initialized:
             return super().get_real(vrs)
         x = self.x
