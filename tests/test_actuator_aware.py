@@ -56,15 +56,20 @@ def test_rows_through_the_winch_on_a_short_horizon(scenario, window, bound, tmp_
 
 
 # --- the estimator and a sensor slower than the controller --------------------------------
+def _tuned_estimator():
+    """The default preset's noise-adaptive estimator on the nominal plant."""
+    v = cc.preset_values("IBTSMC", "tuned")
+    return se.StateEstimator(pm.PlantParams(), v["est_sigma_pos"], v["est_sigma_rate"],
+                             v["est_q_acc"], (v["est_q2"], v["est_q4"], v["est_q6"]),
+                             adaptive=True, window=v["est_noise_window"])
+
+
 def _held_run(period_steps, bias=0.0, t_end=3.0):
     """The estimator on Case 1's plant under a sinusoidal torque, fed exact positions and
     rates every step except the vehicle's rate x2: sampled every `period_steps` steps, held
     in between, with `bias` (m/s). Returns (max |x2_hat - x2| over [1, t_end], estimator)."""
-    v = cc.preset_values("IBTSMC", "tuned")
     p = pm.PlantParams()
-    est = se.StateEstimator(p, v["est_sigma_pos"], v["est_sigma_rate"], v["est_q_acc"],
-                            (v["est_q2"], v["est_q4"], v["est_q6"]), adaptive=True,
-                            window=v["est_noise_window"])
+    est = _tuned_estimator()
     rng = np.random.default_rng(3)
     x = [0.0] * 6
     est.reset(x)
@@ -128,11 +133,8 @@ def test_the_noise_monitor_measures_a_slow_channel_at_its_own_samples():
     """White noise of 1e-3 on a velocity channel sampled every 10 steps and held: the level
     measured at the fresh samples (with the model's increment over the 10 steps) is the
     noise's within 25 %, not the held signal's near-zero second differences."""
-    v = cc.preset_values("IBTSMC", "tuned")
     p = pm.PlantParams()
-    est = se.StateEstimator(p, v["est_sigma_pos"], v["est_sigma_rate"], v["est_q_acc"],
-                            (v["est_q2"], v["est_q4"], v["est_q6"]), adaptive=True,
-                            window=v["est_noise_window"])
+    est = _tuned_estimator()
     rng = np.random.default_rng(5)
     x = [0.0] * 6
     est.reset(x)
