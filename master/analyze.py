@@ -246,9 +246,8 @@ def _fmt(res: dict) -> str:
 
 def plot_figures(results: list[dict], out_dir: Path) -> list[Path]:
     """docs figures: eigenvalue map of both presets, and the paper preset's divergence."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from . import plots
+    plt = plots.pyplot()
     import numpy as np
     cc, _ = _ctrl_module()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -267,8 +266,7 @@ def plot_figures(results: list[dict], out_dir: Path) -> list[Path]:
         ax.grid(alpha=0.3)
     fig.tight_layout()
     p = out_dir / "controller_eigenvalues.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
+    plots.save(fig, p)
     paths.append(p)
     r = loop.simulate_closed_loop("IBTSMC", "paper", 1, t_end=1.0)
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
@@ -287,8 +285,7 @@ def plot_figures(results: list[dict], out_dir: Path) -> list[Path]:
     axes[0].set_title("I-BTSMC, preset paper, Case 1, x(0) = 0: the first second")
     fig.tight_layout()
     p = out_dir / "controller_paper_divergence.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
+    plots.save(fig, p)
     paths.append(p)
     fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     for case, ax in zip((1, 2), axes):
@@ -304,8 +301,7 @@ def plot_figures(results: list[dict], out_dir: Path) -> list[Path]:
     axes[0].set_title("preset tuned, x(0) = 0, x1d(0) = 1 (from t = 5 s)")
     fig.tight_layout()
     p = out_dir / "controller_tuned_z1.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
+    plots.save(fig, p)
     paths.append(p)
     return paths
 

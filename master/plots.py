@@ -18,7 +18,9 @@ LABELS = {"IBTSMC": "I-BTSMC", "ABTSMC": "A-BTSMC", "IBC": "I-BC"}
 UNITS = {1: "m", 2: "m/s", 3: "m/s²", 4: "m/s³ ", 5: "", 6: ""}
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (imported on first use: no display, no cost
+    for runs without figures)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -56,7 +58,7 @@ class Series:
 def save(fig, path: Path) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
-    _plt().close(fig)
+    pyplot().close(fig)
     atomic_write(Path(path), buf.getvalue())
 
 
@@ -70,7 +72,7 @@ def _reference(s: Series) -> np.ndarray | None:
 
 
 def tracking(runs: Sequence[Series], path: Path, title: str, zoom: tuple[float, float]) -> None:
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(8, 4.5))
     ref = next((r for r in (_reference(s) for s in runs) if r is not None), None)
     if ref is not None:
@@ -101,7 +103,7 @@ def tracking(runs: Sequence[Series], path: Path, title: str, zoom: tuple[float, 
 def errors(runs: Sequence[Series], path: Path, title: str, which: Sequence[int],
            zoom: tuple[float, float] | None = None) -> None:
     """z_i against time; with `zoom`, an enlarged inset of that interval in each panel."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(len(which), 1, figsize=(8, 2.3 * len(which)), sharex=True,
                              squeeze=False)
     for ax, i in zip(axes[:, 0], which):
@@ -129,7 +131,7 @@ def errors(runs: Sequence[Series], path: Path, title: str, which: Sequence[int],
 
 def bars(summaries: Sequence[dict], path: Path, title: str, which: Sequence[int]) -> None:
     """Steady-state mean |e|, max |e| and MSE of z_i per controller (log scale)."""
-    plt = _plt()
+    plt = pyplot()
     keys = (("mean_abs", "mean |e|"), ("max_abs", "max |e|"), ("mse", "MSE"))
     fig, axes = plt.subplots(1, 3, figsize=(11, 3.8))
     width = 0.8 / max(1, len(summaries))
@@ -156,7 +158,7 @@ def bars(summaries: Sequence[dict], path: Path, title: str, which: Sequence[int]
 
 
 def estimation(s: Series, path: Path, title: str) -> None:
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
     for ax, d in zip(axes, ("d2", "d4", "d6")):
         if s.has(f"plant.{d}"):
@@ -175,7 +177,7 @@ def estimation(s: Series, path: Path, title: str) -> None:
 
 def control_input(runs: Sequence[Series], path: Path, title: str, tau_max: float | None,
                   labels: Sequence[str] | None = None, zoom: tuple[float, float] | None = None) -> None:
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(2 if zoom else 1, 1, figsize=(8, 6 if zoom else 3.8), squeeze=False)
     styles = ["tab:red", "tab:gray", "tab:blue", "tab:green"]
     for row, ax in enumerate(axes[:, 0]):
@@ -202,7 +204,7 @@ def control_input(runs: Sequence[Series], path: Path, title: str, tau_max: float
 
 
 def tensions(runs: Sequence[Series], path: Path, titles: Sequence[str]) -> None:
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(3, len(runs), figsize=(5.5 * len(runs), 7), sharex=True,
                              squeeze=False)
     for col, (s, ttl) in enumerate(zip(runs, titles)):

@@ -329,9 +329,8 @@ def table_markdown(agg: dict, controllers) -> str:
 # --- figures -------------------------------------------------------------------------------
 
 def plot(out: Path, agg: dict, controllers) -> list[Path]:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from . import plots
+    plt = plots.pyplot()
     import numpy as np
 
     paths = []
@@ -362,8 +361,7 @@ def plot(out: Path, agg: dict, controllers) -> list[Path]:
     fig.suptitle("True tracking error and applied torque against the measurement noise")
     fig.tight_layout()
     p = out / "robustness_noise_curve.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
+    plots.save(fig, p)
     paths.append(p)
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for j, case in enumerate((1, 2)):
@@ -384,8 +382,7 @@ def plot(out: Path, agg: dict, controllers) -> list[Path]:
         axes[j].set_ylabel("max |x1 - x1d| (cm; diverged at 100)")
     fig.tight_layout()
     p = out / "robustness_mismatch.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
+    plots.save(fig, p)
     paths.append(p)
     return paths
 

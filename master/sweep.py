@@ -451,9 +451,8 @@ def write_json_atomic(path: Path, data) -> None:
 def plot_summary(out: Path, cols: list[str], rows: list[dict], metric: str = "z1_max_abs") -> list[Path]:
     """The distribution of `metric` per controller, the success rate, and `metric` against each
     varied parameter."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from . import plots
+    plt = plots.pyplot()
 
     controllers = [c for c in CONTROLLERS if any(r["controller"] == c for r in rows)]
     controllers += sorted({r["controller"] for r in rows} - set(controllers))
@@ -477,8 +476,7 @@ def plot_summary(out: Path, cols: list[str], rows: list[dict], metric: str = "z1
     ax2.set_title("success rate")
     fig.tight_layout()
     p = out / "sweep_distribution.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
+    plots.save(fig, p)
     paths.append(p)
 
     value_cols = [c for c in cols[2:] if c not in ("status", "error") and "." in c]
@@ -500,8 +498,7 @@ def plot_summary(out: Path, cols: list[str], rows: list[dict], metric: str = "z1
         axes.flat[0].legend(fontsize=7)
         fig.tight_layout()
         p = out / "sweep_parameters.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
+        plots.save(fig, p)
         paths.append(p)
     return paths
 
