@@ -427,9 +427,7 @@ class StateEstimator:
                 fresh = [a != b for a, b in zip(y, last)]
                 g = dt / self.window
                 g = 1.0 if g > 1.0 else g
-                hold = self.hold
-                for c in range(6):
-                    hold[c] += g * ((0.0 if fresh[c] else 1.0) - hold[c])
+                self.hold = [h + g * ((0.0 if f else 1.0) - h) for h, f in zip(self.hold, fresh)]
             self._y_last = y
         if self.adaptive and y is not None:
             self._observe_noise(y, x_post, x, dt, fresh)
@@ -462,6 +460,18 @@ class StateEstimator:
             self._m_prev = m_now
             return
         acc, n_since, e1_prev, ms = self._m_acc, self._n_since, self._e1_prev, self.ms
+        if (e1_prev is not None and (fresh is None or all(fresh)) and not any(n_since)
+                and None not in e1_prev):
+            # every channel fresh now and at the last step (sensors at the controller's rate):
+            # the per-step second difference, the same arithmetic as the loop below
+            e1 = [a - b - c for a, b, c in zip(y, y_prev, self._m_prev)]
+            g = dt / self.window
+            g = 1.0 if g > 1.0 else g
+            ms[:] = [m + g * ((a - b) * (a - b) - m) for m, a, b in zip(ms, e1, e1_prev)]
+            self._e1_prev = e1
+            self._y_prev = list(y)
+            self._m_prev = m_now
+            return
         if e1_prev is None:
             e1_prev = self._e1_prev = [None] * 6
         for c in range(6):
