@@ -279,3 +279,57 @@ def test_harness_metrics_use_the_true_state():
     for prm in p:
         for k, v in prm.items():
             assert 0.8 <= v / getattr(pm.PlantParams(), k) <= 1.2
+
+
+def _latency_run(declared: bool, lags=(1, 50, 1, 6, 1, 6), t_end=2.0):
+    """The plant under a fixed torque, noise-free sensors that deliver each channel `lags`
+    steps late (a 50 ms DVL, 6 ms encoder speeds); the estimator told the latencies or not.
+    Returns the max |x_hat - x| per channel over [1, t_end] s (x the current true state)."""
+    v = cc.preset_values("IBTSMC", "tuned")
+    p = pm.PlantParams()
+    est = se.StateEstimator(p, v["est_sigma_pos"], v["est_sigma_rate"], v["est_q_acc"],
+                            (v["est_q2"], v["est_q4"], v["est_q6"]), adaptive=True,
+                            window=v["est_noise_window"],
+                            delays=[n * H if declared else 0.0 for n in lags])
+    x = [0.0, 0.5, 0.0, 0.5, 0.0, 0.5]
+    hist = [list(x)]
+    est.reset(x)
+    err = np.zeros(6)
+    for k in range(int(round(t_end / H))):
+        t = k * H
+        y = [hist[max(0, len(hist) - 1 - n)][c] for c, n in enumerate(lags)]
+        post = est.correct(y)
+        if t >= 1.0:
+            err = np.maximum(err, np.abs(np.asarray(post[0]) - x))
+        tau = 2.0 + 1.5 * math.sin(3.0 * t)
+        est.predict(post, tau, H, y=y)
+        x = pm.advance(t, x, tau, H, p, 1)
+        hist.append(list(x))
+    return err
+
+
+def test_estimator_compensates_declared_sensor_latency():
+    """est_delay1..6: each delayed measurement is compared with the estimate of its instant.
+    Told the latencies, the estimate is the current state (measured: <= 1.3e-4 in every
+    channel); not told, it is the delayed state (the rate of the 50 ms channel off by
+    0.8 m/s: the noise-free gains pass the old value through)."""
+    told, not_told = _latency_run(True), _latency_run(False)
+    assert np.all(told[0::2] < 1e-5) and np.all(told[1::2] < 2e-3)
+    assert not_told[1] > 0.1 and not_told[3] > 0.02
+    assert np.all(told[1:4] < 0.05 * not_told[1:4])
+
+
+def test_latency_floor_limits_the_bandwidth_of_a_delayed_channel():
+    """A channel D old gets no gain of a bandwidth above 1 / (LATENCY_MARGIN D): the variance
+    floor (0 without latency) against the bandwidth rule of latency_floor."""
+    v = cc.preset_values("IBTSMC", "tuned")
+    est = se.StateEstimator(pm.PlantParams(), 1e-3, 1e-2, 0.0, (0.01, 0.05, 0.05),
+                            delays=(0.0, 0.05, 0.0, 0.0, 0.0, 0.0))
+    vp, vv = est.latency_floor(0, H)
+    assert vp == 0.0
+    w = (0.01 / (vv * H)) ** 0.25        # the d-bandwidth from the rate at the floor, 1/s
+    assert w * se.LATENCY_MARGIN * 0.05 == pytest.approx(1.0, rel=1e-12)
+    assert est.latency_floor(1, H) == (0.0, 0.0)
+    with pytest.raises(ValueError, match="est_delay4"):
+        cc.make_controller("IBTSMC", "tuned", est_delay4=-1e-3)
+    assert v["est_delay2"] == 0.0        # the default: no latency

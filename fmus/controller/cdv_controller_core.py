@@ -79,6 +79,9 @@ PAPER_GAINS: dict[str, float] = {
     "est_rate_sigma": 1e-3,
     # lever est_radius: adaptation rate of the angle scale rho = R_true / R (1/s)
     "est_radius_rate": 0.5,
+    # the sensors' latency per channel x1..x6, s (the time from sampling to the controller's
+    # input; 0 = current): the estimator compares each measurement with its estimate of then
+    **{f"est_delay{_i}": 0.0 for _i in range(1, 7)},
     # the actuator known to the controller (issue 9): the closed-loop -3 dB bandwidth of the
     # winch drive's torque response, Hz (0 = the paper's ideal torque source sat(u), eq. 2)
     "act_bw": 0.0,
@@ -148,7 +151,7 @@ _POSITIVE = {"k1", "k2", "k3", "k4", "k5", "k6", "lambda", "tau", "sigma", "Psi"
              "mu_aw", "est_sigma_pos", "est_sigma_rate", "est_noise_window", "est_rate_sigma"}
 #: gains that must be >= 0
 _NONNEGATIVE = ("leakage", "shaping_T", "act_bw", "est_q_acc", "est_q2", "est_q4", "est_q6",
-                "est_radius_rate")
+                "est_radius_rate", *(f"est_delay{_i}" for _i in range(1, 7)))
 
 GAIN_DOC = {
     "k1": "step-1 gain k1 of (17), 1/s", "k2": "step-2 gain k2 of (26), 1/s",
@@ -253,6 +256,10 @@ for _i in (2, 4, 6):
     GAIN_DOC[f"est_q{_i}"] = (f"state estimator: intensity of d{_i}' (random walk of the "
                               f"uncertainty of x{_i}'), (m/s3)^2 s or (rad/s3)^2 s: sets the "
                               f"disturbance bandwidth (q / (sigma_rate^2 dt))^(1/4)")
+for _i in range(1, 7):
+    GAIN_DOC[f"est_delay{_i}"] = (f"state estimator: latency of the measured x{_i}, s (sampling to "
+                                  f"this input; the sensor's datasheet): the measurement is "
+                                  f"compared with the estimate of that instant (0 = current)")
 
 
 #: act_bw: the inner loops' bandwidth (tau + lambda, or k6) at most this fraction of the
@@ -446,7 +453,8 @@ class Controller:
                                       (vals["est_q2"], vals["est_q4"], vals["est_q6"]),
                                       order=2 if vals["est_ramp"] else 1,
                                       adaptive=bool(vals["est_adaptive"]),
-                                      window=vals["est_noise_window"])
+                                      window=vals["est_noise_window"],
+                                      delays=[vals[f"est_delay{i}"] for i in range(1, 7)])
         self._do_rate = bool(vals["est_do_rate"]) and self.est is not None
         self._radius = bool(vals["est_radius"]) and self.est is not None
         self.rho = 1.0          # est_radius: the angle scale R_true / R

@@ -44,6 +44,17 @@ the filter measures it from the measurements themselves and schedules K on it:
   noise goes to 0 the gains approach the measurement itself (x_hat -> y, d_hat a difference
   quotient of the rate), so the chain sees the raw state as before the filter.
 
+Sensor latency (`delays`, per channel, s): a measurement that arrives D_c = n_c steps after it
+was taken (a DVL's ensemble, an encoder speed over a window) is compared with the estimate of
+that time, not of now: the innovation is y_c - (x_hat_c - sum of the filter's model increments
+over the last n_c steps), the model's own motion over the latency moved out of the comparison
+(the same shift for the noise monitor's increments). The correction then acts on the current
+estimate with the steady-state gain (the approximation of Alonso et al. for delayed
+measurements: exact for the position of a constant-velocity motion, and it leaves the past
+estimates alone, so a correction is not applied twice). A 50 ms-old DVL velocity compared with
+the current estimate instead reads the vehicle's acceleration over 50 ms (up to 0.13 m/s in
+Case 2) as a velocity error, and the loop diverged.
+
 Pure Python floats, no numpy (it runs inside an FMU); unique file name across the project's
 FMUs (PythonFMU #228).
 """
@@ -260,6 +271,9 @@ def _model_f(acc, tau_s, d2, d4, d6, r2, r4, r6):
     return f
 
 
+#: latency: the estimate's bandwidth from a channel of latency D at most 1 / (this * D)
+LATENCY_MARGIN = 4.0
+
 _PREDICTIONS: dict = {}
 
 
@@ -300,7 +314,8 @@ class StateEstimator:
 
     def __init__(self, params: plant.PlantParams, sigma_pos: float, sigma_rate: float,
                  q_acc: float, q_dist: Sequence[float], order: int = 1,
-                 h_internal: float = 1e-3, adaptive: bool = False, window: float = 0.1):
+                 h_internal: float = 1e-3, adaptive: bool = False, window: float = 0.1,
+                 delays: Sequence[float] = (0.0,) * 6):
         for name, v in (("sigma_pos", sigma_pos), ("sigma_rate", sigma_rate),
                         ("window", window)):
             if not (math.isfinite(v) and v > 0.0):
@@ -310,6 +325,11 @@ class StateEstimator:
                 raise ValueError(f"parameter {name} = {v} must be finite and >= 0")
         if order not in (1, 2):
             raise ValueError(f"parameter order = {order} is not 1 or 2")
+        if len(delays) != 6:
+            raise ValueError(f"delays: {len(delays)} values, expected 6 (x1..x6)")
+        for i, v in enumerate(delays, 1):
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"parameter est_delay{i} = {v} must be finite and >= 0")
         self.p = params
         self.sigma_pos = float(sigma_pos)
         self.sigma_rate = float(sigma_rate)
@@ -319,15 +339,23 @@ class StateEstimator:
         self.h_internal = h_internal
         self.adaptive = bool(adaptive)
         self.window = float(window)
+        self.delays = tuple(float(v) for v in delays)
+        self._lag_steps: tuple = ()   # n_c = round(delay_c / dt), set at the first prediction
+        self._lag_dt = 0.0
         self.reset([0.0] * 6)
 
     def gains(self, dt: float) -> list:
         """[K_axis] for sample time dt and the design noise (cached per process)."""
-        key = (round(dt, 12), self.sigma_pos, self.sigma_rate, self.q_acc, self.q_dist, self.order)
+        key = (round(dt, 12), self.sigma_pos, self.sigma_rate, self.q_acc, self.q_dist, self.order,
+               self.delays)
         K = _GAIN_CACHE.get(key)
         if K is None:   # (the rounded step, as gain_table)
-            K = [kalman_gain(key[0], self.sigma_pos, self.sigma_rate, self.q_acc, q, self.order)
-                 for q in self.q_dist]
+            K = []
+            for j, q in enumerate(self.q_dist):
+                vp, vv = self.latency_floor(j, key[0])
+                sp = math.sqrt(vp) if vp > self.sigma_pos ** 2 else self.sigma_pos
+                sv = math.sqrt(vv) if vv > self.sigma_rate ** 2 else self.sigma_rate
+                K.append(kalman_gain(key[0], sp, sv, self.q_acc, q, self.order))
             if len(_GAIN_CACHE) > 64:
                 _GAIN_CACHE.clear()
             _GAIN_CACHE[key] = K
@@ -358,6 +386,10 @@ class StateEstimator:
         # measurement itself, so that a moving scale is not read as noise
         self.scale = [1.0] * 6
         self._K_dt = 0.0
+        # sensor latency: the filter's model increments of the last steps (newest last) and
+        # per channel their sum over its latency (the estimate's motion since the sample)
+        self._incs: list = []
+        self.lag = [0.0] * 6
 
     def noise_sigma(self) -> list:
         """The measured noise level (standard deviation per sample) of the measured x1..x6, in
@@ -381,9 +413,10 @@ class StateEstimator:
         dd = list(self.dd)
         last = self._y_last
         r = y if raw is None else raw
+        lag = self.lag   # the estimate at the instant each channel's sample was taken
         for j, (ip, iv) in enumerate(AXES):
-            ep = y[ip] - self.x[ip]
-            ev = y[iv] - self.x[iv]
+            ep = y[ip] - (self.x[ip] - lag[ip])
+            ev = y[iv] - (self.x[iv] - lag[iv])
             if last is not None:
                 if r[ip] == last[ip]:
                     ep = 0.0
@@ -429,8 +462,11 @@ class StateEstimator:
                 g = 1.0 if g > 1.0 else g
                 self.hold = [h + g * ((0.0 if f else 1.0) - h) for h, f in zip(self.hold, fresh)]
             self._y_last = y
+        m_now = None
+        if any(self.delays):
+            m_now = self._shift_increments(x_post, x, dt)
         if self.adaptive and y is not None:
-            self._observe_noise(y, x_post, x, dt, fresh)
+            self._observe_noise(y, x_post, x, dt, fresh, m_now)
         self.x = x
         self.d = d
         self.dd = list(dd)
@@ -446,14 +482,37 @@ class StateEstimator:
         else:
             self.K = self.gains(dt)
 
-    def _observe_noise(self, y, x_post, x_prior, dt, fresh=None) -> None:
+    def _shift_increments(self, x_post, x_prior, dt) -> list:
+        """Sensor latency: record this step's model increment, update each channel's sum over
+        its latency (`lag`, used by `correct`) and return the increment of n_c steps ago per
+        channel (the one a latency-n_c measurement's own increment shows now; 0 while the
+        record is shorter), in the filter's coordinates."""
+        if abs(dt - self._lag_dt) > 1e-9 * dt:
+            self._lag_steps = tuple(int(D / dt + 0.5) for D in self.delays)
+            self._lag_dt = dt
+        n = self._lag_steps
+        incs = self._incs
+        incs.append([b - a for a, b in zip(x_post, x_prior)])
+        keep = max(n) + 1
+        if len(incs) > keep:
+            del incs[:len(incs) - keep]
+        L = len(incs)
+        # the exact sums (no running sum: no drift over a long run); n_c + 1 <= 51 terms
+        self.lag = [math.fsum(incs[i][c] for i in range(L - n[c], L)) if 0 < n[c] < L
+                    else (math.fsum(v[c] for v in incs) if n[c] else 0.0) for c in range(6)]
+        return [incs[L - 1 - n[c]][c] if n[c] < L else 0.0 for c in range(6)]
+
+    def _observe_noise(self, y, x_post, x_prior, dt, fresh=None, m_delayed=None) -> None:
         """One sample of the noise monitor (see the module docstring); y the measurement in
         its own units (x / scale). A channel is measured at its fresh samples only (`fresh`:
         which channels changed since the last step; None: all): e1 = y - y_at_last_fresh -
         the model's increment since then, e the change of e1 between fresh samples, weighted
         by the time between them (for a channel fresh every step this is the per-step
         second difference)."""
-        m_now = [(b - a) / c for a, b, c in zip(x_post, x_prior, self.scale)]
+        if m_delayed is None:
+            m_now = [(b - a) / c for a, b, c in zip(x_post, x_prior, self.scale)]
+        else:   # sensor latency: the increment of the step the sample belongs to
+            m_now = [a / c for a, c in zip(m_delayed, self.scale)]
         y_prev = self._y_prev
         if y_prev is None:
             self._y_prev = list(y)
@@ -516,6 +575,21 @@ class StateEstimator:
             if n_eff > 1:
                 tab = gain_table(dt * n_eff, self.q_acc, q, self.order)
             fp, fv = Nf / Np, Nf / Nv
-            out.append(interpolated_gain(tab, cp * cp * ms[2 * j] / 6.0 / (fp * fp),
-                                         cv * cv * ms[2 * j + 1] / 6.0 / (fv * fv)))
+            vp, vv = self.latency_floor(j, dt)
+            out.append(interpolated_gain(tab, max(vp, cp * cp * ms[2 * j] / 6.0 / (fp * fp)),
+                                         max(vv, cv * cv * ms[2 * j + 1] / 6.0 / (fv * fv))))
         return out
+
+    def latency_floor(self, j: int, dt: float) -> tuple:
+        """(position, rate) noise variances below which axis j's gains do not go, for its
+        channels' latencies: a measurement D old can only carry an estimate of bandwidth well
+        below 1 / D (a delayed loop of higher gain oscillates: with the noise-free pass-through
+        gains and a 50 ms DVL the estimate diverged). The filter's bandwidth from a channel of
+        variance r is about (q / (r dt))^(1/4) through a rate and (q / (r dt))^(1/6) through a
+        position (q = the axis' est_q); the floor keeps it <= 1 / (LATENCY_MARGIN D):
+        r >= q (LATENCY_MARGIN D)^4 / dt (rate), q (LATENCY_MARGIN D)^6 / dt (position).
+        0 without latency."""
+        q = self.q_dist[j]
+        ip, iv = AXES[j]
+        Dp, Dv = LATENCY_MARGIN * self.delays[ip], LATENCY_MARGIN * self.delays[iv]
+        return q * Dp ** 6 / dt, q * Dv ** 4 / dt
