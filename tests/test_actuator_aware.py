@@ -31,6 +31,12 @@ def test_act_bw_scales_the_inner_loops_by_the_cascade_rule():
     vb = dict(cc.preset_values("IBC", "tuned"), act_bw=24.8)
     sb = cc.actuator_scaled(vb, "IBC")
     assert sb["k6"] == pytest.approx(45.0 * c) and sb["tau"] == vb["tau"]
+    # the robust terms' decay rates are last-step rates too: A-BTSMC's n_i, the others' a_i
+    assert s["a2"] == pytest.approx(0.1 * c) and s["a6"] == pytest.approx(0.1 * c)
+    assert s["n_i"] == v["n_i"] and sb["a4"] == pytest.approx(0.1 * c)
+    va = dict(cc.preset_values("ABTSMC", "tuned"), act_bw=24.8)
+    sa = cc.actuator_scaled(va, "ABTSMC")
+    assert sa["n_i"] == pytest.approx(0.15 * c) and sa["a2"] == va["a2"]
     with pytest.raises(ValueError, match="act_bw"):
         cc.make_controller("IBTSMC", act_bw=-1.0)
 

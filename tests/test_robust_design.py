@@ -333,3 +333,40 @@ def test_latency_floor_limits_the_bandwidth_of_a_delayed_channel():
     with pytest.raises(ValueError, match="est_delay4"):
         cc.make_controller("IBTSMC", "tuned", est_delay4=-1e-3)
     assert v["est_delay2"] == 0.0        # the default: no latency
+
+
+def test_rate_sigma_counts_slow_and_late_rate_channels_as_the_gains_do():
+    """The observers' rate weight (est_do_rate) takes the rate channel's noise as the filter
+    counts it: the measured level itself when every channel is fresh and timely (the noise
+    rows: bit for bit noise_sigma's), inflated for a channel held between samples, at least
+    the latency floor for a late one."""
+    p = pm.PlantParams()
+    v = cc.preset_values("IBTSMC", "tuned")
+    args = (p, v["est_sigma_pos"], v["est_sigma_rate"], v["est_q_acc"],
+            (v["est_q2"], v["est_q4"], v["est_q6"]))
+    est = se.StateEstimator(*args, adaptive=True, window=0.1)
+    x = [0.0, 0.5, 0.0, 0.5, 0.0, 0.5]
+    est.reset(x)
+    rng = np.random.default_rng(5)
+    for k in range(300):
+        y = list(np.asarray(x) + np.asarray(rh.ISSUE_SIGMA) * rng.standard_normal(6))
+        est.predict(est.correct(y), 2.0, H, y=y)
+    assert est.rate_sigma() == est.noise_sigma()[1::2]
+    # the x2 channel held for 10 steps beside a fresh x1: its weight counts a 10 x larger sigma
+    held = se.StateEstimator(*args, adaptive=True, window=0.1)
+    held.reset(x)
+    last = x[1]
+    for k in range(600):
+        y = list(np.asarray(x) + np.asarray(rh.ISSUE_SIGMA) * rng.standard_normal(6))
+        if k % 10:
+            y[1] = last
+        last = y[1]
+        held.predict(held.correct(y), 2.0, H, y=y)
+    ratio = held.rate_sigma()[0] / held.noise_sigma()[1]
+    assert 8.0 < ratio < 12.0        # N_v / N_p = 10, the hold fraction a running mean
+    late = se.StateEstimator(*args, adaptive=True, window=0.1,
+                             delays=(0.0, 0.05, 0.0, 0.0, 0.0, 0.0))
+    late.reset(x)
+    for k in range(100):
+        late.predict(late.correct(x), 2.0, H, y=x)
+    assert late.rate_sigma()[0] == pytest.approx(math.sqrt(late.latency_floor(0, H)[1]))

@@ -273,11 +273,16 @@ def actuator_scaled(vals: dict, kind: str) -> dict:
     (k6 for I-BC), so that the loop that the actuator closes stays within its bandwidth;
     act_bw = 0 (ideal actuator): unchanged. Measured in docs/robustness.md: the tuned inner
     loops (45 1/s) through the 24.8 Hz HydraulicWinch diverge in Case 2 at a scale >= 0.55
-    and track at <= 0.45."""
+    and track at <= 0.45. The robust terms' decay rates (A-BTSMC's n_i of tau_i e^{-n_i t},
+    the others' a_i of c_i e^{-a_i t}, 1/s) are rates of the last step too and take the same
+    scale: the boundary layer shrinks, and the term stiffens towards a switch, no faster than
+    the slowed loop (A-BTSMC's layer vanishing at the paper's rate chattered through the
+    winch at Case 2's 15 s switch and diverged)."""
     bw = vals["act_bw"]
     if bw <= 0.0:
         return vals
     names = ("k3", "k6") if kind == "IBC" else ("k3", "tau", "lambda")
+    names += ("n_i",) if kind == "ABTSMC" else ("a2", "a4", "a6")
     w_inner = vals["k6"] if kind == "IBC" else vals["tau"] + vals["lambda"]
     c = min(1.0, ACT_SEPARATION * 2.0 * math.pi * bw / w_inner)
     out = dict(vals)
@@ -510,13 +515,15 @@ class Controller:
             self._est_post = self.est.correct(x, y_raw)
             x, dh = self._est_post[0], self._est_post[1]
             if self._do_rate:      # the estimator's uncertainties give the observers' rate
-                sig = self.est.noise_sigma()
+                # the rate channels' noise as the filter counts it (a slow or late channel
+                # leaves the rate, and d_hat, to the position: its weight falls with it)
+                sig = self.est.rate_sigma()
                 s0 = self.vals["est_rate_sigma"]
-                w2 = 1.0 / (1.0 + (sig[1] / s0) ** 2)
+                w2 = 1.0 / (1.0 + (sig[0] / s0) ** 2)
                 if self.true_chain:
                     unc, wts = {2: dh[0]}, {2: w2}
                 else:
-                    unc, wts = {2: dh[0], 4: dh[1]}, {2: w2, 4: 1.0 / (1.0 + (sig[3] / s0) ** 2)}
+                    unc, wts = {2: dh[0], 4: dh[1]}, {2: w2, 4: 1.0 / (1.0 + (sig[1] / s0) ** 2)}
         ref_d = ref
         T = self.vals["shaping_T"]
         if T > 0.0:

@@ -399,6 +399,28 @@ class StateEstimator:
             return [self.sigma_pos, self.sigma_rate] * 3
         return [math.sqrt(v / 6.0) for v in self.ms]
 
+    def rate_sigma(self) -> list:
+        """Per axis, the noise level (standard deviation per sample, the measurement's units)
+        of its rate channel as the gains count it: the measured level (`noise_sigma`), times
+        N_c / N_f for a channel slower than its axis's other one, at least the latency floor
+        (`latency_floor`). With every channel fresh and no latency, noise_sigma's rate values."""
+        sig = self.noise_sigma()
+        out = []
+        for j, (ip, iv) in enumerate(AXES):
+            v = sig[iv] * sig[iv]
+            if self.adaptive:
+                Np = 1.0 / max(1e-3, 1.0 - self.hold[ip])
+                Nv = 1.0 / max(1e-3, 1.0 - self.hold[iv])
+                if Nv > Np:
+                    v *= (Nv / Np) ** 2
+            if self.delays[iv]:
+                dt = self._lag_dt or self._K_dt
+                if dt > 0.0:
+                    c = self.scale[iv]
+                    v = max(v, self.latency_floor(j, dt)[1] / (c * c))
+            out.append(math.sqrt(v) if v != sig[iv] * sig[iv] else sig[iv])
+        return out
+
     def correct(self, y: Sequence[float], raw: Optional[Sequence[float]] = None) -> tuple:
         """(x_hat, d_hat, d_hat') a posteriori for the measurement y; pure (the prior is not
         moved). `raw`: the measurement as the sensors gave it (y = scale * raw, default y).
