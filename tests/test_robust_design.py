@@ -351,7 +351,7 @@ def test_rate_sigma_counts_slow_and_late_rate_channels_as_the_gains_do():
     for k in range(300):
         y = list(np.asarray(x) + np.asarray(rh.ISSUE_SIGMA) * rng.standard_normal(6))
         est.predict(est.correct(y), 2.0, H, y=y)
-    assert est.rate_sigma() == est.noise_sigma()[1::2]
+    assert [est.rate_sigma(j) for j in range(3)] == est.noise_sigma()[1::2]
     # the x2 channel held for 10 steps beside a fresh x1: its weight counts a 10 x larger sigma
     held = se.StateEstimator(*args, adaptive=True, window=0.1)
     held.reset(x)
@@ -362,11 +362,11 @@ def test_rate_sigma_counts_slow_and_late_rate_channels_as_the_gains_do():
             y[1] = last
         last = y[1]
         held.predict(held.correct(y), 2.0, H, y=y)
-    ratio = held.rate_sigma()[0] / held.noise_sigma()[1]
+    ratio = held.rate_sigma(0) / held.noise_sigma()[1]
     assert 8.0 < ratio < 12.0        # N_v / N_p = 10, the hold fraction a running mean
     late = se.StateEstimator(*args, adaptive=True, window=0.1,
                              delays=(0.0, 0.05, 0.0, 0.0, 0.0, 0.0))
     late.reset(x)
     for k in range(100):
         late.predict(late.correct(x), 2.0, H, y=x)
-    assert late.rate_sigma()[0] == pytest.approx(math.sqrt(late.latency_floor(0, H)[1]))
+    assert late.rate_sigma(0) == pytest.approx(math.sqrt(late.latency_floor(0, H)[1]))

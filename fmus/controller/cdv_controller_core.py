@@ -517,13 +517,13 @@ class Controller:
             if self._do_rate:      # the estimator's uncertainties give the observers' rate
                 # the rate channels' noise as the filter counts it (a slow or late channel
                 # leaves the rate, and d_hat, to the position: its weight falls with it)
-                sig = self.est.rate_sigma()
                 s0 = self.vals["est_rate_sigma"]
-                w2 = 1.0 / (1.0 + (sig[0] / s0) ** 2)
+                w2 = 1.0 / (1.0 + (self.est.rate_sigma(0) / s0) ** 2)
                 if self.true_chain:
                     unc, wts = {2: dh[0]}, {2: w2}
                 else:
-                    unc, wts = {2: dh[0], 4: dh[1]}, {2: w2, 4: 1.0 / (1.0 + (sig[1] / s0) ** 2)}
+                    w4 = 1.0 / (1.0 + (self.est.rate_sigma(1) / s0) ** 2)
+                    unc, wts = {2: dh[0], 4: dh[1]}, {2: w2, 4: w4}
         ref_d = ref
         T = self.vals["shaping_T"]
         if T > 0.0:

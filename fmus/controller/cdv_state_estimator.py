@@ -399,27 +399,25 @@ class StateEstimator:
             return [self.sigma_pos, self.sigma_rate] * 3
         return [math.sqrt(v / 6.0) for v in self.ms]
 
-    def rate_sigma(self) -> list:
-        """Per axis, the noise level (standard deviation per sample, the measurement's units)
-        of its rate channel as the gains count it: the measured level (`noise_sigma`), times
-        N_c / N_f for a channel slower than its axis's other one, at least the latency floor
-        (`latency_floor`). With every channel fresh and no latency, noise_sigma's rate values."""
-        sig = self.noise_sigma()
-        out = []
-        for j, (ip, iv) in enumerate(AXES):
-            v = sig[iv] * sig[iv]
-            if self.adaptive:
-                Np = 1.0 / max(1e-3, 1.0 - self.hold[ip])
-                Nv = 1.0 / max(1e-3, 1.0 - self.hold[iv])
-                if Nv > Np:
-                    v *= (Nv / Np) ** 2
-            if self.delays[iv]:
-                dt = self._lag_dt or self._K_dt
-                if dt > 0.0:
-                    c = self.scale[iv]
-                    v = max(v, self.latency_floor(j, dt)[1] / (c * c))
-            out.append(math.sqrt(v) if v != sig[iv] * sig[iv] else sig[iv])
-        return out
+    def rate_sigma(self, j: int) -> float:
+        """The noise level (standard deviation per sample, the measurement's units) of axis j's
+        rate channel as the gains count it: the measured level (`noise_sigma`), times N_v / N_p
+        when it is held between samples longer than the axis's position, at least the latency
+        floor (`latency_floor`). With every channel fresh and timely, noise_sigma's value."""
+        ip, iv = AXES[j]
+        if not self.adaptive:
+            sig = self.sigma_rate
+        else:
+            sig = math.sqrt(self.ms[iv] / 6.0)   # (as noise_sigma)
+            hp, hv = self.hold[ip], self.hold[iv]
+            if hv > hp:
+                sig *= max(1e-3, 1.0 - hp) / max(1e-3, 1.0 - hv)
+        if self.delays[iv] and self._lag_dt > 0.0:
+            c = self.scale[iv]
+            v = self.latency_floor(j, self._lag_dt)[1] / (c * c)
+            if v > sig * sig:
+                sig = math.sqrt(v)
+        return sig
 
     def correct(self, y: Sequence[float], raw: Optional[Sequence[float]] = None) -> tuple:
         """(x_hat, d_hat, d_hat') a posteriori for the measurement y; pure (the prior is not
