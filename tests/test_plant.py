@@ -362,3 +362,11 @@ def test_fmu_with_slack_and_damping(fmu_dir):
         x = pm.advance(k * H, x, 0.0, H, p, pm.CASE_NONE)
         assert f.get(*[f"x{i}" for i in range(1, 7)]) == pytest.approx(x, rel=1e-12, abs=1e-15)
     f.close()
+
+
+def test_equal_parameter_sets_share_the_compiled_step():
+    """A new but equal PlantParams per call does not trace the RK4 step again (it did: 7 ms
+    per pm.advance call); another parameter set gets its own step."""
+    f = pm.step_function(pm.PlantParams(), 1)
+    assert f is not None and pm.step_function(pm.PlantParams(), 1) is f
+    assert pm.step_function(pm.PlantParams(M=120.0), 1) is not f

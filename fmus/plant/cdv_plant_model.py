@@ -315,14 +315,21 @@ def step_function(p: PlantParams, case: int, piece: int = 0):
     entry = _STEPS.get(key)
     if entry is not None and entry[0] is p:
         return entry[1]
-    try:
-        fn = compile_rk4(lambda tau_s: _plant_f(p, case, piece, tau_s, ad.sin, ad.cos),
-                         ("tau_s",), "plant_rk4")
-    except TypeError:
-        fn = None
+    # an equal parameter set (a new PlantParams() per call) shares the compiled step: it is a
+    # function of the values only (tracing again cost ~7 ms per call)
+    vkey = (p, case, piece)
+    if vkey in _STEPS:
+        fn = _STEPS[vkey]
+    else:
+        try:
+            fn = compile_rk4(lambda tau_s: _plant_f(p, case, piece, tau_s, ad.sin, ad.cos),
+                             ("tau_s",), "plant_rk4")
+        except TypeError:
+            fn = None
     if len(_STEPS) > 64:
         _STEPS.clear()
     _STEPS[key] = (p, fn)   # p held: its id is not reused while the entry lives
+    _STEPS[vkey] = fn
     return fn
 
 
