@@ -41,14 +41,21 @@ def test_act_bw_scales_the_inner_loops_by_the_cascade_rule():
         cc.make_controller("IBTSMC", act_bw=-1.0)
 
 
-@pytest.mark.parametrize("scenario,window,bound", [
-    ("case2_hydraulic", (14.5, 15.4), 0.03),     # the 15 s switch: measured 1.37 cm
-    ("case1_realistic", (6.0, 7.0), 0.02),       # measured 0.65 cm over [6, 7] s
+@pytest.mark.parametrize("scenario,controller,window,bound", [
+    ("case2_hydraulic", None, (14.5, 15.4), 0.03),     # the 15 s switch: measured 1.37 cm
+    ("case1_realistic", None, (6.0, 7.0), 0.02),       # measured 0.632 cm over [6, 7] s
+    # A-BTSMC through the winch (diverged before its n_i took act_bw's scale: 1.6e4 cm);
+    # measured 1.97 cm
+    ("case2_hydraulic", "ABTSMC", (14.5, 15.4), 0.03),
+    # realistic Case 2 through the switch: bounded (diverged before the observers' rate weight
+    # counted the slow DVL); 5.96 cm there, over the row's 4 cm (docs/robustness.md)
+    ("case2_realistic", None, (14.5, 16.0), 0.08),
 ])
-def test_rows_through_the_winch_on_a_short_horizon(scenario, window, bound, tmp_path):
+def test_rows_through_the_winch_on_a_short_horizon(scenario, controller, window, bound, tmp_path):
     """The hydraulic Case 2 row (diverged before act_bw: 1.95e4 cm) and the realistic Case 1
-    row (diverged before the held-channel handling: 1.23e3 cm), on a short horizon."""
-    prep = run_cmd.prepare(scenario, None, None, [])
+    row (diverged before the held-channel handling: 1.23e3 cm), on a short horizon; the
+    fixes of issue 9's third round that turned divergence into bounded runs."""
+    prep = run_cmd.prepare(scenario, controller, None, [])
     prep = run_cmd.shorten(prep, window[1])
     res = run_cmd.execute(prep)
     assert res.status == "ok"
