@@ -370,3 +370,28 @@ def test_rate_sigma_counts_slow_and_late_rate_channels_as_the_gains_do():
     for k in range(100):
         late.predict(late.correct(x), 2.0, H, y=x)
     assert late.rate_sigma(0) == pytest.approx(math.sqrt(late.latency_floor(0, H)[1]))
+
+
+def test_latency_sums_equal_the_direct_sums_and_cost_no_more_for_long_latencies():
+    """`lag` (prefix sums in a ring) against the direct sum of the last n_c model increments,
+    to 1e-12 of the distance moved; a latency up to MAX_DELAY is accepted, beyond it named."""
+    p = pm.PlantParams()
+    lags = (0, 3, 50, 7, 1, 2000)
+    est = se.StateEstimator(p, 1e-3, 1e-2, 0.0, (0.01, 0.05, 0.05), adaptive=True,
+                            delays=[n * H for n in lags])
+    x = [0.0, 0.5, 0.0, 0.5, 0.0, 0.5]
+    est.reset(x)
+    incs = []
+    for k in range(2500):
+        post = est.correct(x)
+        est.predict(post, 2.0 + math.sin(3e-3 * k), H, y=x)
+        incs.append([b - a for a, b in zip(post[0], est.x)])
+        x = pm.advance(k * H, x, 2.0, H, p, 1)
+        if k in (10, 60, 2100, 2499):
+            for c, n in enumerate(lags):
+                direct = math.fsum(v[c] for v in incs[len(incs) - n:]) if n else 0.0
+                moved = math.fsum(abs(v[c]) for v in incs)
+                assert abs(est.lag[c] - direct) <= 1e-12 * max(1.0, moved)
+    se.StateEstimator(p, 1e-3, 1e-2, 0.0, (0.01,) * 3, delays=(se.MAX_DELAY,) + (0.0,) * 5)
+    with pytest.raises(ValueError, match="est_delay3"):
+        se.StateEstimator(p, 1e-3, 1e-2, 0.0, (0.01,) * 3, delays=(0.0, 0.0, 11.0, 0.0, 0.0, 0.0))

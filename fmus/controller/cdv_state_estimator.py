@@ -273,6 +273,8 @@ def _model_f(acc, tau_s, d2, d4, d6, r2, r4, r6):
 
 #: latency: the estimate's bandwidth from a channel of latency D at most 1 / (this * D)
 LATENCY_MARGIN = 4.0
+#: the longest sensor latency accepted, s (a channel this late carries a bandwidth <= 0.025 1/s)
+MAX_DELAY = 10.0
 
 _PREDICTIONS: dict = {}
 
@@ -328,8 +330,8 @@ class StateEstimator:
         if len(delays) != 6:
             raise ValueError(f"delays: {len(delays)} values, expected 6 (x1..x6)")
         for i, v in enumerate(delays, 1):
-            if not (math.isfinite(v) and v >= 0.0):
-                raise ValueError(f"parameter est_delay{i} = {v} must be finite and >= 0")
+            if not (math.isfinite(v) and 0.0 <= v <= MAX_DELAY):
+                raise ValueError(f"parameter est_delay{i} = {v} must be in [0, {MAX_DELAY}] s")
         self.p = params
         self.sigma_pos = float(sigma_pos)
         self.sigma_rate = float(sigma_rate)
@@ -341,7 +343,6 @@ class StateEstimator:
         self.window = float(window)
         self.delays = tuple(float(v) for v in delays)
         self._lag_steps: tuple = ()   # n_c = round(delay_c / dt), set at the first prediction
-        self._lag_dt = 0.0
         self.reset([0.0] * 6)
 
     def gains(self, dt: float) -> list:
@@ -388,7 +389,11 @@ class StateEstimator:
         self._K_dt = 0.0
         # sensor latency: the filter's model increments of the last steps (newest last) and
         # per channel their sum over its latency (the estimate's motion since the sample)
-        self._incs: list = []
+        # P_j = the sum of the first j increments, in a ring of the last R (see _shift_increments;
+        # _lag_dt = 0: the ring is laid out at the next prediction)
+        self._pre: list = []
+        self._n_inc = 0
+        self._lag_dt = 0.0
         self.lag = [0.0] * 6
 
     def noise_sigma(self) -> list:
@@ -506,21 +511,28 @@ class StateEstimator:
         """Sensor latency: record this step's model increment, update each channel's sum over
         its latency (`lag`, used by `correct`) and return the increment of n_c steps ago per
         channel (the one a latency-n_c measurement's own increment shows now; 0 while the
-        record is shorter), in the filter's coordinates."""
+        record is shorter), in the filter's coordinates. O(1) per step whatever the latency:
+        prefix sums P_j of the increments in a ring of max(n) + 2, lag_c = P_k - P_(k - n_c)
+        (their rounding is that of P, about ulp(the distance moved), not a running drift)."""
         if abs(dt - self._lag_dt) > 1e-9 * dt:
             self._lag_steps = tuple(int(D / dt + 0.5) for D in self.delays)
             self._lag_dt = dt
+            self._pre = [None] * (max(self._lag_steps) + 2)
+            self._pre[0] = [0.0] * 6
+            self._n_inc = 0
         n = self._lag_steps
-        incs = self._incs
-        incs.append([b - a for a, b in zip(x_post, x_prior)])
-        keep = max(n) + 1
-        if len(incs) > keep:
-            del incs[:len(incs) - keep]
-        L = len(incs)
-        # the exact sums (no running sum: no drift over a long run); n_c + 1 <= 51 terms
-        self.lag = [math.fsum(incs[i][c] for i in range(L - n[c], L)) if 0 < n[c] < L
-                    else (math.fsum(v[c] for v in incs) if n[c] else 0.0) for c in range(6)]
-        return [incs[L - 1 - n[c]][c] if n[c] < L else 0.0 for c in range(6)]
+        pre, R = self._pre, len(self._pre)
+        k = self._n_inc
+        last = pre[k % R]
+        k += 1
+        cur = pre[k % R] = [p + (b - a) for p, a, b in zip(last, x_post, x_prior)]
+        self._n_inc = k
+        self.lag = [cur[c] - pre[(k - n[c]) % R][c] if n[c] < k else cur[c] for c in range(6)]
+        out = []
+        for c in range(6):
+            j = k - n[c]   # the increment number j = P_j - P_(j-1), 0 before the record
+            out.append(pre[j % R][c] - pre[(j - 1) % R][c] if j >= 1 else 0.0)
+        return out
 
     def _observe_noise(self, y, x_post, x_prior, dt, fresh=None, m_delayed=None) -> None:
         """One sample of the noise monitor (see the module docstring); y the measurement in
