@@ -259,7 +259,8 @@ for _i in (2, 4, 6):
 for _i in range(1, 7):
     GAIN_DOC[f"est_delay{_i}"] = (f"state estimator: latency of the measured x{_i}, s (sampling to "
                                   f"this input; the sensor's datasheet): the measurement is "
-                                  f"compared with the estimate of that instant (0 = current)")
+                                  f"compared with the estimate of that instant (0 = current; "
+                                  f"at most 10 s)")
 
 
 #: act_bw: the inner loops' bandwidth (tau + lambda, or k6) at most this fraction of the
