@@ -20,7 +20,11 @@ ARGS = ["--samples", "16", "--seed", "4", "--controller", "IBC", "--workers", "1
 
 @pytest.fixture(scope="module")
 def scen(tmp_path_factory):
-    return short_scenario(tmp_path_factory.mktemp("scen"), 0.1)
+    # 0.4 s runs: the tests that stop or kill a part of a running sweep must find it
+    # unfinished after they saw its first rows, also when another test process loads the
+    # machine. With 0.1 s runs (16 rows in 1.2 s) one of them failed once in ten runs of
+    # `pytest -n 2` (its log was lost; these are the tests of the suite with such a race)
+    return short_scenario(tmp_path_factory.mktemp("scen"), 0.4)
 
 
 @pytest.fixture(scope="module")
