@@ -236,8 +236,8 @@ LEVER_DOC = {
 GAIN_DOC.update({
     "act_bw": "closed-loop -3 dB bandwidth of the actuator's torque response, Hz (0 = ideal "
               "torque source, eq. 2): with act_bw > 0 the inner loops (k3 and the last step's "
-              "tau, lambda, or k6 for I-BC) are scaled down so that their bandwidth stays at "
-              "most ACT_SEPARATION = 1/10 of the actuator's",
+              "tau, lambda, or k6 for I-BC; the robust terms' decay rates a_i, n_i) are scaled down "
+              "so that their bandwidth stays at most ACT_SEPARATION = 1/10 of the actuator's",
     "est_sigma_pos": "state estimator: design noise (per sample) of the measured positions "
                      "x1 (m), x3, x5 (rad)",
     "est_sigma_rate": "state estimator: design noise (per sample) of the measured rates "

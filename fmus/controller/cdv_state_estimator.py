@@ -342,6 +342,7 @@ class StateEstimator:
         self.adaptive = bool(adaptive)
         self.window = float(window)
         self.delays = tuple(float(v) for v in delays)
+        self._has_delay = any(self.delays)
         self._lag_steps: tuple = ()   # n_c = round(delay_c / dt), set at the first prediction
         self.reset([0.0] * 6)
 
@@ -387,10 +388,8 @@ class StateEstimator:
         # measurement itself, so that a moving scale is not read as noise
         self.scale = [1.0] * 6
         self._K_dt = 0.0
-        # sensor latency: the filter's model increments of the last steps (newest last) and
-        # per channel their sum over its latency (the estimate's motion since the sample)
-        # P_j = the sum of the first j increments, in a ring of the last R (see _shift_increments;
-        # _lag_dt = 0: the ring is laid out at the next prediction)
+        # sensor latency: P_j = the sum of the first j model increments, in a ring of the last
+        # R (see _shift_increments; _lag_dt = 0: the ring is laid out at the next prediction)
         self._pre: list = []
         self._n_inc = 0
         self._lag_dt = 0.0
@@ -409,20 +408,13 @@ class StateEstimator:
         rate channel as the gains count it: the measured level (`noise_sigma`), times N_v / N_p
         when it is held between samples longer than the axis's position, at least the latency
         floor (`latency_floor`). With every channel fresh and timely, noise_sigma's value."""
-        ip, iv = AXES[j]
+        iv = AXES[j][1]
+        dt = self._K_dt or self._lag_dt   # (0 before the first prediction: no floor yet)
         if not self.adaptive:
-            sig = self.sigma_rate
-        else:
-            sig = math.sqrt(self.ms[iv] / 6.0)   # (as noise_sigma)
-            hp, hv = self.hold[ip], self.hold[iv]
-            if hv > hp:
-                sig *= max(1e-3, 1.0 - hp) / max(1e-3, 1.0 - hv)
-        if self.delays[iv] and self._lag_dt > 0.0:
-            c = self.scale[iv]
-            v = self.latency_floor(j, self._lag_dt)[1] / (c * c)
-            if v > sig * sig:
-                sig = math.sqrt(v)
-        return sig
+            vv = self.latency_floor(j, dt)[1] if dt > 0.0 else 0.0
+            return math.sqrt(vv) if vv > self.sigma_rate ** 2 else self.sigma_rate
+        c = self.scale[iv]
+        return math.sqrt(self.counted_variances(j, dt)[1] / (c * c))
 
     def correct(self, y: Sequence[float], raw: Optional[Sequence[float]] = None) -> tuple:
         """(x_hat, d_hat, d_hat') a posteriori for the measurement y; pure (the prior is not
@@ -488,7 +480,7 @@ class StateEstimator:
                 self.hold = [h + g * ((0.0 if f else 1.0) - h) for h, f in zip(self.hold, fresh)]
             self._y_last = y
         m_now = None
-        if any(self.delays):
+        if self._has_delay:
             m_now = self._shift_increments(x_post, x, dt)
         if self.adaptive and y is not None:
             self._observe_noise(y, x_post, x, dt, fresh, m_now)
@@ -584,33 +576,39 @@ class StateEstimator:
 
     def adaptive_gains(self, dt: float) -> list:
         """[K_axis] interpolated at the measured noise level (table cached per process)."""
-        ms = self.ms
-        c = self.scale
         out = []
         tabs = {}
         for j, q in enumerate(self.q_dist):
             tab = tabs.get(q)
             if tab is None:
                 tab = tabs[q] = gain_table(dt, self.q_acc, q, self.order)
-            cp, cv = c[2 * j], c[2 * j + 1]
-            # sensors slower than the controller: a channel fresh in a fraction 1 - h of the
-            # samples has a period of N = 1 / (1 - h) steps. The axis is corrected at its
-            # channels' fresh samples, with the steady-state gain of the faster channel's
-            # period N_f (a 100 Hz suite read at 1 kHz: the gain of a 10 ms filter, applied
-            # every 10th step); the slower channel counts with its variance * (N / N_f)^2
-            # (a 10 Hz DVL beside a 1 kHz position: 1e4, since its value is up to a period
-            # old; the axis leans on the faster channel)
-            Np = 1.0 / max(1e-3, 1.0 - self.hold[2 * j])
-            Nv = 1.0 / max(1e-3, 1.0 - self.hold[2 * j + 1])
-            Nf = Np if Np < Nv else Nv
-            n_eff = int(Nf + 0.5)
+            vp, vv, n_eff = self.counted_variances(j, dt)
             if n_eff > 1:
                 tab = gain_table(dt * n_eff, self.q_acc, q, self.order)
-            fp, fv = Nf / Np, Nf / Nv
-            vp, vv = self.latency_floor(j, dt)
-            out.append(interpolated_gain(tab, max(vp, cp * cp * ms[2 * j] / 6.0 / (fp * fp)),
-                                         max(vv, cv * cv * ms[2 * j + 1] / 6.0 / (fv * fv))))
+            out.append(interpolated_gain(tab, vp, vv))
         return out
+
+    def counted_variances(self, j: int, dt: float) -> tuple:
+        """(position variance, rate variance, n_eff) of axis j as the adaptive gains count
+        them, in the filter's coordinates: the measured levels (noise monitor), a slower
+        channel's inflated, each at least its latency floor; n_eff the faster channel's period
+        in steps, whose gain table the axis uses.
+
+        Sensors slower than the controller: a channel fresh in a fraction 1 - h of the samples
+        has a period of N = 1 / (1 - h) steps. The axis is corrected at its channels' fresh
+        samples, with the steady-state gain of the faster channel's period N_f (a 100 Hz suite
+        read at 1 kHz: the gain of a 10 ms filter, applied every 10th step); the slower channel
+        counts with its variance * (N / N_f)^2 (a 10 Hz DVL beside a 1 kHz position: 1e4, since
+        its value is up to a period old; the axis leans on the faster channel)."""
+        ms, c = self.ms, self.scale
+        cp, cv = c[2 * j], c[2 * j + 1]
+        Np = 1.0 / max(1e-3, 1.0 - self.hold[2 * j])
+        Nv = 1.0 / max(1e-3, 1.0 - self.hold[2 * j + 1])
+        Nf = Np if Np < Nv else Nv
+        fp, fv = Nf / Np, Nf / Nv
+        vp, vv = self.latency_floor(j, dt) if dt > 0.0 else (0.0, 0.0)
+        return (max(vp, cp * cp * ms[2 * j] / 6.0 / (fp * fp)),
+                max(vv, cv * cv * ms[2 * j + 1] / 6.0 / (fv * fv)), int(Nf + 0.5))
 
     def latency_floor(self, j: int, dt: float) -> tuple:
         """(position, rate) noise variances below which axis j's gains do not go, for its
