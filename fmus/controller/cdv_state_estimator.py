@@ -414,7 +414,7 @@ class StateEstimator:
             vv = self.latency_floor(j, dt)[1] if dt > 0.0 else 0.0
             return math.sqrt(vv) if vv > self.sigma_rate ** 2 else self.sigma_rate
         c = self.scale[iv]
-        return math.sqrt(self.counted_variances(j, dt)[1] / (c * c))
+        return math.sqrt(self._counted(j, dt, 1) / (c * c))
 
     def correct(self, y: Sequence[float], raw: Optional[Sequence[float]] = None) -> tuple:
         """(x_hat, d_hat, d_hat') a posteriori for the measurement y; pure (the prior is not
@@ -600,15 +600,24 @@ class StateEstimator:
         read at 1 kHz: the gain of a 10 ms filter, applied every 10th step); the slower channel
         counts with its variance * (N / N_f)^2 (a 10 Hz DVL beside a 1 kHz position: 1e4, since
         its value is up to a period old; the axis leans on the faster channel)."""
-        ms, c = self.ms, self.scale
-        cp, cv = c[2 * j], c[2 * j + 1]
-        Np = 1.0 / max(1e-3, 1.0 - self.hold[2 * j])
-        Nv = 1.0 / max(1e-3, 1.0 - self.hold[2 * j + 1])
-        Nf = Np if Np < Nv else Nv
-        fp, fv = Nf / Np, Nf / Nv
-        vp, vv = self.latency_floor(j, dt) if dt > 0.0 else (0.0, 0.0)
-        return (max(vp, cp * cp * ms[2 * j] / 6.0 / (fp * fp)),
-                max(vv, cv * cv * ms[2 * j + 1] / 6.0 / (fv * fv)), int(Nf + 0.5))
+        return (self._counted(j, dt, 0), self._counted(j, dt, 1),
+                int(min(self._period(2 * j), self._period(2 * j + 1)) + 0.5))
+
+    def _period(self, ch: int) -> float:
+        """Channel ch's sample period in steps, N = 1 / (1 - hold fraction)."""
+        return 1.0 / max(1e-3, 1.0 - self.hold[ch])
+
+    def _counted(self, j: int, dt: float, which: int) -> float:
+        """counted_variances' position (which = 0) or rate (1) variance of axis j."""
+        ch = 2 * j + which
+        N, No = self._period(ch), self._period(2 * j + 1 - which)
+        f = (N if N < No else No) / N      # N_f / N_c
+        c = self.scale[ch]
+        v = c * c * self.ms[ch] / 6.0 / (f * f)
+        if self._has_delay and dt > 0.0:
+            floor = self.latency_floor(j, dt)[which]
+            v = floor if floor > v else v
+        return v
 
     def latency_floor(self, j: int, dt: float) -> tuple:
         """(position, rate) noise variances below which axis j's gains do not go, for its
