@@ -85,13 +85,18 @@ PAPER_GAINS: dict[str, float] = {
     # the actuator known to the controller (issue 9): the closed-loop -3 dB bandwidth of the
     # winch drive's torque response, Hz (0 = the paper's ideal torque source sat(u), eq. 2)
     "act_bw": 0.0,
+    # jump detection (lever est_jump; issue 9): while the running mean of an axis' normalised
+    # position innovation exceeds est_jump_level, its disturbance intensity est_q is multiplied
+    # by est_jump_q (the weight then decays with est_jump_hold), running mean over
+    # est_jump_window, s
+    "est_jump_q": 100.0, "est_jump_level": 0.8, "est_jump_window": 0.02, "est_jump_hold": 0.2,
 }
 PAPER_LEVERS: dict[str, bool] = {"true_chain": False, "exact_derivatives": False,
                                  "sampled_do_rate": False, "clamp_integral": False, "aw_start": False,
                                  "anti_windup": True, "state_estimator": False,
                                  "estimator_do": False, "est_ramp": False,
                                  "est_adaptive": False, "est_do_rate": False,
-                                 "est_radius": False,
+                                 "est_radius": False, "est_jump": False,
                                  # the paper's blocks, each on as printed (for ablations)
                                  **{name: True for name in (
                                      "use_rbf", "use_robust_term", "use_observer",
@@ -123,6 +128,10 @@ _TUNED_COMMON = {
     # the angles scaled by an online estimate of R_true / R (a radius off by 20 % made the
     # known model's cable deformations wrong by metres: divergence under mismatch)
     "est_adaptive": True, "est_do_rate": True, "est_radius": True,
+    # D9 (issue 9, jump detection): the disturbance steps of Case 2 (d2 by 2.8 m/s^2 at t = 15 s)
+    # met the filter's low disturbance bandwidth (q2 = 0.01, chosen for the noise rows'
+    # torque): the axis' intensity times est_jump_q = 100 while its innovations show a jump
+    "est_jump": True,
     # q2 = 0.01 on the vehicle's axis (0.05 before): sensors slower than the controller
     # leave the vehicle's axis to fewer or older samples, and 0.05 made the torque noise
     # 141 / 149 N.m RMS behind a 100 Hz suite with the row-2 noise (0.01: 97 / 120 N.m) and
@@ -148,10 +157,12 @@ _POSITIVE = {"k1", "k2", "k3", "k4", "k5", "k6", "lambda", "tau", "sigma", "Psi"
              "c2", "c4", "c6", "a2", "a4", "a6", "alpha3", "alpha4", "alpha5", "alpha6", "beta3",
              "beta4", "beta5", "beta6", "zeta3", "zeta4", "zeta5", "zeta6", "tau_m", "r_i",
              "tau_i", "n_i", "rbf_width", "rbf_pos_scale", "rbf_rate_scale", "rbf_y_scale", "k_aw",
-             "mu_aw", "est_sigma_pos", "est_sigma_rate", "est_noise_window", "est_rate_sigma"}
+             "mu_aw", "est_sigma_pos", "est_sigma_rate", "est_noise_window", "est_rate_sigma",
+             "est_jump_level", "est_jump_window", "est_jump_hold"}
 #: gains that must be >= 0
 _NONNEGATIVE = ("leakage", "shaping_T", "act_bw", "est_q_acc", "est_q2", "est_q4", "est_q6",
-                "est_radius_rate", *(f"est_delay{_i}" for _i in range(1, 7)))
+                "est_radius_rate",
+                *(f"est_delay{_i}" for _i in range(1, 7)))
 
 GAIN_DOC = {
     "k1": "step-1 gain k1 of (17), 1/s", "k2": "step-2 gain k2 of (26), 1/s",
@@ -230,6 +241,10 @@ LEVER_DOC = {
                   "estimate of R_true / R (normalised gradient on the estimator's d2_hat with "
                   "the regressor d(F1 - F2)/dR / (M + dM)), so that the known model's cable "
                   "deformations hold for a winch and wheel radius off the nominal (lever)",
+    "est_jump": "with state_estimator: detect jumps of the disturbances (the running mean of "
+                "an axis' normalised position innovation over est_jump_window above "
+                "est_jump_level) and raise that axis' disturbance intensity by est_jump_q "
+                "while one lasts (lever)",
     "state_estimator": "filter the measured x1..x6 by the extended-state Kalman filter on the "
                        "known model (cdv_state_estimator) before the chain (lever; paper = false)",
 }
@@ -256,6 +271,18 @@ for _i in (2, 4, 6):
     GAIN_DOC[f"est_q{_i}"] = (f"state estimator: intensity of d{_i}' (random walk of the "
                               f"uncertainty of x{_i}'), (m/s3)^2 s or (rad/s3)^2 s: sets the "
                               f"disturbance bandwidth (q / (sigma_rate^2 dt))^(1/4)")
+GAIN_DOC.update({
+    "est_jump_q": "with est_jump: factor (>= 1) of an axis' disturbance intensity est_q while a "
+                  "jump of its disturbance is detected (faster d_hat through steps, the design "
+                  "bandwidth, and so the torque noise, in between)",
+    "est_jump_level": "with est_jump: the detection threshold on the running mean of the axis' "
+                      "position innovation divided by its noise level (dimensionless; white "
+                      "innovations give a mean of standard deviation sqrt(g / (2 - g)), "
+                      "g = dt / est_jump_window)",
+    "est_jump_window": "with est_jump: time constant of that running mean, s",
+    "est_jump_hold": "with est_jump: the fast gains' weight decays with this time constant "
+                     "after the last detection, s",
+})
 for _i in range(1, 7):
     GAIN_DOC[f"est_delay{_i}"] = (f"state estimator: latency of the measured x{_i}, s (sampling to "
                                   f"this input; the sensor's datasheet): the measurement is "
@@ -323,6 +350,8 @@ def validate_values(vals: dict) -> None:
     for name in BOOL_NAMES:
         if not isinstance(vals[name], bool):
             raise ValueError(f"parameter {name} = {vals[name]!r} is not a boolean")
+    if vals["est_jump_q"] < 1.0:
+        raise ValueError(f"parameter est_jump_q = {vals['est_jump_q']} must be >= 1")
     if vals["est_do_rate"] and vals["sampled_do_rate"]:
         raise ValueError("parameter est_do_rate = true needs sampled_do_rate = false "
                          "(two sources of the observers' rate)")
@@ -460,7 +489,11 @@ class Controller:
                                       order=2 if vals["est_ramp"] else 1,
                                       adaptive=bool(vals["est_adaptive"]),
                                       window=vals["est_noise_window"],
-                                      delays=[vals[f"est_delay{i}"] for i in range(1, 7)])
+                                      delays=[vals[f"est_delay{i}"] for i in range(1, 7)],
+                                      jump_q=vals["est_jump_q"] if vals["est_jump"] else 1.0,
+                                      jump_level=vals["est_jump_level"],
+                                      jump_window=vals["est_jump_window"],
+                                      jump_hold=vals["est_jump_hold"])
         self._do_rate = bool(vals["est_do_rate"]) and self.est is not None
         self._radius = bool(vals["est_radius"]) and self.est is not None
         self.rho = 1.0          # est_radius: the angle scale R_true / R

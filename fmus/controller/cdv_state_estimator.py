@@ -271,6 +271,11 @@ def _model_f(acc, tau_s, d2, d4, d6, r2, r4, r6):
     return f
 
 
+#: jump detection runs only on an axis whose position noise level is at least this (m or rad):
+#: below it the gains pass the measurement through already (the noise-free case, where the
+#: innovations are the model's one-step error and not noise)
+JUMP_MIN_SIGMA = 1.0e-6
+
 #: latency: the estimate's bandwidth from a channel of latency D at most 1 / (this * D)
 LATENCY_MARGIN = 4.0
 #: the longest sensor latency accepted, s (a channel this late carries a bandwidth <= 0.025 1/s)
@@ -317,7 +322,8 @@ class StateEstimator:
     def __init__(self, params: plant.PlantParams, sigma_pos: float, sigma_rate: float,
                  q_acc: float, q_dist: Sequence[float], order: int = 1,
                  h_internal: float = 1e-3, adaptive: bool = False, window: float = 0.1,
-                 delays: Sequence[float] = (0.0,) * 6):
+                 delays: Sequence[float] = (0.0,) * 6, jump_q: float = 1.0,
+                 jump_level: float = 0.8, jump_window: float = 0.02, jump_hold: float = 0.2):
         for name, v in (("sigma_pos", sigma_pos), ("sigma_rate", sigma_rate),
                         ("window", window)):
             if not (math.isfinite(v) and v > 0.0):
@@ -332,6 +338,12 @@ class StateEstimator:
         for i, v in enumerate(delays, 1):
             if not (math.isfinite(v) and 0.0 <= v <= MAX_DELAY):
                 raise ValueError(f"parameter est_delay{i} = {v} must be in [0, {MAX_DELAY}] s")
+        if not (math.isfinite(jump_q) and jump_q >= 1.0):
+            raise ValueError(f"parameter est_jump_q = {jump_q} must be finite and >= 1")
+        for name, v in (("est_jump_level", jump_level), ("est_jump_window", jump_window),
+                        ("est_jump_hold", jump_hold)):
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"parameter {name} = {v} must be finite and > 0")
         self.p = params
         self.sigma_pos = float(sigma_pos)
         self.sigma_rate = float(sigma_rate)
@@ -344,23 +356,32 @@ class StateEstimator:
         self.delays = tuple(float(v) for v in delays)
         self._has_delay = any(self.delays)
         self._lag_steps: tuple = ()   # n_c = round(delay_c / dt), set at the first prediction
+        self.jump_q = float(jump_q)   # 1: no jump detection
+        self.jump_level = float(jump_level)
+        self.jump_window = float(jump_window)
+        self.jump_hold = float(jump_hold)
         self.reset([0.0] * 6)
 
-    def gains(self, dt: float) -> list:
-        """[K_axis] for sample time dt and the design noise (cached per process)."""
+    def gains(self, dt: float, boost: float = 1.0) -> list:
+        """[K_axis] for sample time dt and the design noise (cached per process), for the
+        disturbance intensities q_j * boost."""
         key = (round(dt, 12), self.sigma_pos, self.sigma_rate, self.q_acc, self.q_dist, self.order,
-               self.delays)
+               self.delays, boost)
         K = _GAIN_CACHE.get(key)
         if K is None:   # (the rounded step, as gain_table)
             K = []
             for j, q in enumerate(self.q_dist):
-                vp, vv = self.latency_floor(j, key[0])
+                vp, vv = self.latency_floor(j, key[0], boost)
                 sp = math.sqrt(vp) if vp > self.sigma_pos ** 2 else self.sigma_pos
                 sv = math.sqrt(vv) if vv > self.sigma_rate ** 2 else self.sigma_rate
-                K.append(kalman_gain(key[0], sp, sv, self.q_acc, q, self.order))
+                K.append(kalman_gain(key[0], sp, sv, self.q_acc, q * boost, self.order))
             if len(_GAIN_CACHE) > 64:
                 _GAIN_CACHE.clear()
             _GAIN_CACHE[key] = K
+        if boost == 1.0 and self.jump_q > 1.0:
+            for j in range(3):
+                vp = self.latency_floor(j, key[0])[0]
+                self._jump_sigma[j] = math.sqrt(vp) if vp > self.sigma_pos ** 2 else self.sigma_pos
         return K
 
     def reset(self, x0: Sequence[float]) -> None:
@@ -394,6 +415,13 @@ class StateEstimator:
         self._n_inc = 0
         self._lag_dt = 0.0
         self.lag = [0.0] * 6
+        # jump detection (see _detect_jump): per axis the running mean of the normalised
+        # position innovation, the weight of the fast gains, the position noise level the
+        # gains count (set with the gains) and the fast gains (made when a jump first shows)
+        self.jump_mean = [0.0, 0.0, 0.0]
+        self.jump = [0.0, 0.0, 0.0]
+        self._jump_sigma = [0.0, 0.0, 0.0]
+        self._K_fast: Optional[list] = None
 
     def noise_sigma(self) -> list:
         """The measured noise level (standard deviation per sample) of the measured x1..x6, in
@@ -440,6 +468,10 @@ class StateEstimator:
                 if r[iv] == last[iv]:
                     ev = 0.0
             K = self.K[j]
+            m = self.jump[j]
+            if m > 0.0 and self._K_fast is not None:   # a jump: towards the fast gains
+                K = [[a + m * (b - a) for a, b in zip(ra, rb)]
+                     for ra, rb in zip(K, self._K_fast[j])]
             x[ip] += K[0][0] * ep + K[0][1] * ev
             x[iv] += K[1][0] * ep + K[1][1] * ev
             d[j] += K[2][0] * ep + K[2][1] * ev
@@ -484,6 +516,8 @@ class StateEstimator:
             m_now = self._shift_increments(x_post, x, dt)
         if self.adaptive and y is not None:
             self._observe_noise(y, x_post, x, dt, fresh, m_now)
+        if self.jump_q > 1.0 and y is not None and self.K is not None:
+            self._detect_jump(y, dt, fresh)
         self.x = x
         self.d = d
         self.dd = list(dd)
@@ -494,10 +528,16 @@ class StateEstimator:
             if (self.K is None or self._n_pred % GAIN_EVERY == 0
                     or abs(self._K_dt - dt) > 1e-9 * dt):
                 self.K = self.adaptive_gains(dt)
+                self._K_fast = None
                 self._K_dt = dt
             self._n_pred += 1
         else:
             self.K = self.gains(dt)
+            self._K_fast = None
+            self._K_dt = dt
+        if self.jump_q > 1.0 and self._K_fast is None and max(self.jump) > 0.0:
+            self._K_fast = (self.adaptive_gains(dt, self.jump_q) if self.adaptive
+                            else self.gains(dt, self.jump_q))
 
     def _shift_increments(self, x_post, x_prior, dt) -> list:
         """Sensor latency: record this step's model increment, update each channel's sum over
@@ -574,21 +614,53 @@ class StateEstimator:
             n_since[c] = 0
         self._m_prev = m_now
 
-    def adaptive_gains(self, dt: float) -> list:
-        """[K_axis] interpolated at the measured noise level (table cached per process)."""
+    def _detect_jump(self, y, dt, fresh) -> None:
+        """Jump detection (lever est_jump): a step of an axis' disturbance d_j (Case 2's
+        switch at t = 15 s moves d2 by 2.8 m/s^2) leaves the filter's position innovations
+        nu = y_pos - x_hat_pos (at the sample instant) of one sign, growing as d t^2 / 2, where
+        a filter tuned for the noise rows (a low disturbance bandwidth) needs 0.1-0.2 s to
+        follow. Per axis, at its fresh position samples: the running mean of nu / sigma
+        (sigma the position noise level the gains count) over est_jump_window; while its
+        magnitude exceeds est_jump_level the axis is corrected with the gains of the intensity
+        q_j * est_jump_q (weight 1), the weight decaying with est_jump_hold afterwards
+        (correct blends the gains). For white innovations the mean has the standard deviation
+        sqrt(g / (2 - g)), g = dt / window (0.16 at 1 ms and 20 ms): the level 0.8 is 5 of
+        them. Off on an axis whose noise level is below JUMP_MIN_SIGMA. Classical maneuver detection of target tracking (Bar-Shalom, adaptive process
+        noise), on the mean rather than the sum of squares so that a jump shows within a few
+        samples. In the measurement's units times scale, as `correct`."""
+        g = dt / self.jump_window
+        g = 1.0 if g > 1.0 else g
+        decay = math.exp(-dt / self.jump_hold)
+        lag, xp, sc = self.lag, self.x, self.scale
+        for j, (ip, _) in enumerate(AXES):
+            sig = self._jump_sigma[j]
+            if sig >= JUMP_MIN_SIGMA and (fresh is None or fresh[ip]):
+                nu = (sc[ip] * y[ip] - (xp[ip] - lag[ip])) / sig
+                self.jump_mean[j] += g * (nu - self.jump_mean[j])
+            mj = self.jump[j] * decay
+            if abs(self.jump_mean[j]) > self.jump_level:
+                mj = 1.0
+            self.jump[j] = mj if mj > 1e-3 else 0.0
+
+    def adaptive_gains(self, dt: float, boost: float = 1.0) -> list:
+        """[K_axis] interpolated at the measured noise level (table cached per process), for
+        the disturbance intensities q_j * boost (est_jump's fast gains: boost = jump_q)."""
         out = []
         tabs = {}
         for j, q in enumerate(self.q_dist):
+            q = q * boost
             tab = tabs.get(q)
             if tab is None:
                 tab = tabs[q] = gain_table(dt, self.q_acc, q, self.order)
-            vp, vv, n_eff = self.counted_variances(j, dt)
+            vp, vv, n_eff = self.counted_variances(j, dt, boost)
             if n_eff > 1:
                 tab = gain_table(dt * n_eff, self.q_acc, q, self.order)
             out.append(interpolated_gain(tab, vp, vv))
+            if boost == 1.0:
+                self._jump_sigma[j] = math.sqrt(vp)
         return out
 
-    def counted_variances(self, j: int, dt: float) -> tuple:
+    def counted_variances(self, j: int, dt: float, boost: float = 1.0) -> tuple:
         """(position variance, rate variance, n_eff) of axis j as the adaptive gains count
         them, in the filter's coordinates: the measured levels (noise monitor), a slower
         channel's inflated, each at least its latency floor; n_eff the faster channel's period
@@ -600,14 +672,14 @@ class StateEstimator:
         read at 1 kHz: the gain of a 10 ms filter, applied every 10th step); the slower channel
         counts with its variance * (N / N_f)^2 (a 10 Hz DVL beside a 1 kHz position: 1e4, since
         its value is up to a period old; the axis leans on the faster channel)."""
-        return (self._counted(j, dt, 0), self._counted(j, dt, 1),
+        return (self._counted(j, dt, 0, boost), self._counted(j, dt, 1, boost),
                 int(min(self._period(2 * j), self._period(2 * j + 1)) + 0.5))
 
     def _period(self, ch: int) -> float:
         """Channel ch's sample period in steps, N = 1 / (1 - hold fraction)."""
         return 1.0 / max(1e-3, 1.0 - self.hold[ch])
 
-    def _counted(self, j: int, dt: float, which: int) -> float:
+    def _counted(self, j: int, dt: float, which: int, boost: float = 1.0) -> float:
         """counted_variances' position (which = 0) or rate (1) variance of axis j."""
         ch = 2 * j + which
         N, No = self._period(ch), self._period(2 * j + 1 - which)
@@ -615,11 +687,11 @@ class StateEstimator:
         c = self.scale[ch]
         v = c * c * self.ms[ch] / 6.0 / (f * f)
         if self._has_delay and dt > 0.0:
-            floor = self.latency_floor(j, dt)[which]
+            floor = self.latency_floor(j, dt, boost)[which]
             v = floor if floor > v else v
         return v
 
-    def latency_floor(self, j: int, dt: float) -> tuple:
+    def latency_floor(self, j: int, dt: float, boost: float = 1.0) -> tuple:
         """(position, rate) noise variances below which axis j's gains do not go, for its
         channels' latencies: a measurement D old can only carry an estimate of bandwidth well
         below 1 / D (a delayed loop of higher gain oscillates: with the noise-free pass-through
@@ -627,8 +699,8 @@ class StateEstimator:
         variance r is about (q / (r dt))^(1/4) through a rate and (q / (r dt))^(1/6) through a
         position (q = the axis' est_q); the floor keeps it <= 1 / (LATENCY_MARGIN D):
         r >= q (LATENCY_MARGIN D)^4 / dt (rate), q (LATENCY_MARGIN D)^6 / dt (position).
-        0 without latency."""
-        q = self.q_dist[j]
+        0 without latency. boost: the factor of q (est_jump's fast gains)."""
+        q = self.q_dist[j] * boost
         ip, iv = AXES[j]
         Dp, Dv = LATENCY_MARGIN * self.delays[ip], LATENCY_MARGIN * self.delays[iv]
         return q * Dp ** 6 / dt, q * Dv ** 4 / dt
