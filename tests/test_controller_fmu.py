@@ -97,6 +97,7 @@ def test_fmu_external_reference_and_preset(fmu_dir):
     ("tau_m", float("nan"), "parameter tau_m"), ("preset", "best", "parameter preset"),
     ("trajectory_case", 5, "parameter trajectory_case"), ("mu_aw", 0.0, "parameter mu_aw"),
     ("est_delay2", -0.01, "parameter est_delay2"), ("est_delay6", 11.0, "parameter est_delay6"),
+    ("est_jump_q", 0.5, "parameter est_jump_q"),
 ])
 def test_fmu_rejects_bad_parameters(fmu_dir, name, value, text):
     f = open_fmu(fmu_dir / "IBTSMC.fmu", initialize=False, instance=f"bad_{name}")

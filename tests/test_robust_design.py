@@ -208,7 +208,7 @@ def test_default_preset_has_the_robust_design():
         v = cc.preset_values(kind, "tuned")
         assert v["state_estimator"] and not v["estimator_do"]
         assert not v["sampled_do_rate"]
-        assert v["est_adaptive"] and v["est_do_rate"] and v["est_radius"]
+        assert v["est_adaptive"] and v["est_do_rate"] and v["est_radius"] and v["est_jump"]
         p = cc.preset_values(kind, "paper")
         assert not p["state_estimator"]
 
@@ -395,3 +395,70 @@ def test_latency_sums_equal_the_direct_sums_and_cost_no_more_for_long_latencies(
     se.StateEstimator(p, 1e-3, 1e-2, 0.0, (0.01,) * 3, delays=(se.MAX_DELAY,) + (0.0,) * 5)
     with pytest.raises(ValueError, match="est_delay3"):
         se.StateEstimator(p, 1e-3, 1e-2, 0.0, (0.01,) * 3, delays=(0.0, 0.0, 11.0, 0.0, 0.0, 0.0))
+
+
+def _jump_run(jump_q, sigma_pos=1e-4, t_end=1.0, t_step=0.5, step=2.8, seed=5):
+    """The plant's known model moving from x = (0, 0.5, 0, 0.5, 0, 0.5) (measurements that
+    change at every sample) with no torque, d2 stepping by `step`
+    m/s^2 at t_step, measured at 1 kHz with white noise sigma_pos (the realistic suite's draw
+    wire), the rates with 1 cm/s or 1 mrad/s; the default preset's estimator (with jump_q).
+    Returns t, d2_hat, the vehicle's jump weight. The body follows the filter's own model
+    exactly (its prediction function with the true d2), so d2 is all the filter has to find."""
+    v = cc.preset_values("IBTSMC", "tuned")
+    p = pm.PlantParams()
+    est = se.StateEstimator(p, v["est_sigma_pos"], v["est_sigma_rate"], v["est_q_acc"],
+                            (v["est_q2"], v["est_q4"], v["est_q6"]), adaptive=True,
+                            window=v["est_noise_window"], jump_q=jump_q,
+                            jump_level=v["est_jump_level"], jump_window=v["est_jump_window"],
+                            jump_hold=v["est_jump_hold"])
+    fn = se.prediction_function(p)
+    rng = np.random.default_rng(seed)
+    x = [0.0, 0.5, 0.0, 0.5, 0.0, 0.5]
+    est.reset(x)
+    sig = [sigma_pos, 1e-2, 1e-4, 1e-3, 1e-4, 1e-3]
+    T, DH, M = [], [], []
+    for k in range(int(round(t_end / H))):
+        t = k * H
+        y = list(np.asarray(x) + np.asarray(sig) * rng.standard_normal(6))
+        post = est.correct(y)
+        T.append(t); DH.append(post[1][0]); M.append(est.jump[0])
+        est.predict(post, 0.0, H, y=y)
+        d2 = step if t >= t_step else 0.0
+        x = list(fn((*x, 0.0, d2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5 * H, H, H)))
+    return np.array(T), np.array(DH), np.array(M)
+
+
+def test_jump_detection_follows_a_disturbance_step_and_stays_quiet_without_one():
+    """est_jump: a 2.8 m/s^2 step of d2 (Case 2's switch) behind 0.1 mm position noise. With
+    the detector, d2_hat is within 30 % of the step 60 ms after it (measured: 0.28 m/s^2 off);
+    without, 1.54 m/s^2 off then (the noise rows' disturbance bandwidth). Before the step the
+    detector stays off (white innovations: their running mean has a standard deviation of 0.16
+    against the level 0.8), and it fires within 30 ms of the step (measured 24 ms)."""
+    t, dh_on, m_on = _jump_run(100.0)
+    _, dh_off, m_off = _jump_run(1.0)
+    assert not m_off.any()                       # jump_q = 1: no detection
+    before = (t >= 0.1) & (t < 0.5)
+    assert np.mean(m_on[before] > 0.0) < 0.01    # false alarms (measured: none)
+    first = t[(t >= 0.5) & (m_on == 1.0)][0]
+    assert first - 0.5 < 0.03
+    k = np.searchsorted(t, 0.56)
+    assert abs(dh_on[k] - 2.8) < 0.3 * 2.8
+    assert abs(dh_off[k] - 2.8) > 0.3 * 2.8      # the detector does the work
+    late = t >= 0.9                              # both settled on the step
+    assert np.all(np.abs(dh_on[late] - 2.8) < 0.5)
+
+
+def test_jump_detection_is_off_on_noise_free_measurements():
+    """Below JUMP_MIN_SIGMA the gains already pass the measurement through: no detection
+    (the innovations there are the model's one-step error, and the fast gains would only
+    cost time). The noise monitor starts at the design noise, 1 mm, and falls with its 0.1 s
+    window: below 1e-6 m after about 1.4 s; the step at 2 s."""
+    t, dh, m = _jump_run(100.0, sigma_pos=0.0, t_end=2.5, t_step=2.0)
+    assert not m[t >= 1.6].any()
+
+
+def test_jump_parameters_are_validated():
+    for name, val in (("est_jump_q", 0.5), ("est_jump_level", 0.0), ("est_jump_window", -1.0),
+                      ("est_jump_hold", float("nan"))):
+        with pytest.raises(ValueError, match=name):
+            cc.make_controller("IBTSMC", "tuned", **{name: val})

@@ -128,7 +128,7 @@ _TUNED_COMMON = {
     # the angles scaled by an online estimate of R_true / R (a radius off by 20 % made the
     # known model's cable deformations wrong by metres: divergence under mismatch)
     "est_adaptive": True, "est_do_rate": True, "est_radius": True,
-    # D9 (issue 9, jump detection): the disturbance steps of Case 2 (d2 by 2.8 m/s^2 at t = 15 s)
+    # D10 (issue 9, jump detection): the disturbance steps of Case 2 (d2 by 2.8 m/s^2 at t = 15 s)
     # met the filter's low disturbance bandwidth (q2 = 0.01, chosen for the noise rows'
     # torque): the axis' intensity times est_jump_q = 100 while its innovations show a jump
     "est_jump": True,
