@@ -55,6 +55,12 @@ estimates alone, so a correction is not applied twice). A 50 ms-old DVL velocity
 the current estimate instead reads the vehicle's acceleration over 50 ms (up to 0.13 m/s in
 Case 2) as a velocity error, and the loop diverged.
 
+Jump detection (`jump_q` > 1, the controllers' lever est_jump): the disturbance intensities
+are set for steady noise, so a step of a disturbance (Case 2's switch) is followed only in
+0.1-0.2 s. Per axis the running mean of the normalised position innovation shows such a step
+within a few samples; while it exceeds `jump_level` the axis is corrected with the gains of
+q * jump_q, the weight decaying with `jump_hold` afterwards (`_detect_jump`).
+
 Pure Python floats, no numpy (it runs inside an FMU); unique file name across the project's
 FMUs (PythonFMU #228).
 """
@@ -625,17 +631,20 @@ class StateEstimator:
         q_j * est_jump_q (weight 1), the weight decaying with est_jump_hold afterwards
         (correct blends the gains). For white innovations the mean has the standard deviation
         sqrt(g / (2 - g)), g = dt / window (0.16 at 1 ms and 20 ms): the level 0.8 is 5 of
-        them. Off on an axis whose noise level is below JUMP_MIN_SIGMA. Classical maneuver detection of target tracking (Bar-Shalom, adaptive process
-        noise), on the mean rather than the sum of squares so that a jump shows within a few
-        samples. In the measurement's units times scale, as `correct`."""
-        g = dt / self.jump_window
-        g = 1.0 if g > 1.0 else g
+        them; a position sampled every N steps (held in between) updates the mean at its
+        samples with g = N dt / window. Off on an axis whose noise level is below
+        JUMP_MIN_SIGMA. Classical maneuver detection of target tracking (adaptive process
+        noise, Bar-Shalom), on the signed mean rather than the sum of squares so that a step
+        shows within a few samples. In the measurement's units times scale, as `correct`."""
+        g1 = dt / self.jump_window
         decay = math.exp(-dt / self.jump_hold)
         lag, xp, sc = self.lag, self.x, self.scale
         for j, (ip, _) in enumerate(AXES):
             sig = self._jump_sigma[j]
             if sig >= JUMP_MIN_SIGMA and (fresh is None or fresh[ip]):
                 nu = (sc[ip] * y[ip] - (xp[ip] - lag[ip])) / sig
+                g = g1 * self._period(ip)
+                g = 1.0 if g > 1.0 else g
                 self.jump_mean[j] += g * (nu - self.jump_mean[j])
             mj = self.jump[j] * decay
             if abs(self.jump_mean[j]) > self.jump_level:
