@@ -457,6 +457,33 @@ def test_jump_detection_is_off_on_noise_free_measurements():
     assert not m[t >= 1.6].any()
 
 
+def _quantized_case2(t_end):
+    """Case 2 behind the row-2 noise with the vehicle position from a 1 mm encoder without
+    noise (sensors.sigma1 = 0, quantum1 = 1 mm), monolithic: (status, max |x1 - x1d| from
+    5 s on)."""
+    from cdvsim.master import run_cmd
+    prep = run_cmd.prepare("case2_sensors", None, None,
+                           ["sensors.sigma1=0", "sensors.quantum1=1e-3"])
+    res = run_cmd.execute(run_cmd.shorten(prep, t_end), "monolithic")
+    col = res.columns.index("plant.x1")
+    err = max((abs(r[col] - cc.reference(t, 2)[0]) for t, r in zip(res.times, res.rows)
+               if t >= 5.0), default=math.inf)
+    return res.status, err
+
+
+def test_jump_detection_leaves_a_coarse_encoder_alone(monkeypatch):
+    """A 1 mm encoder's rounding is correlated from sample to sample, not white. With the
+    detector on every axis (an earlier version) Case 2 diverged after 12 s (with or without
+    the resolution guard); on the vehicle's axis with the guard (the default) the run equals
+    the run without detection (1.99 cm, 238 N.m RMS: poor, but bounded). The full 20 s: the
+    divergence comes late."""
+    st, err = _quantized_case2(20.0)
+    assert st == "ok" and err < 0.03
+    monkeypatch.setattr(se, "JUMP_AXES", (0, 1, 2))
+    st, err = _quantized_case2(20.0)
+    assert st != "ok" or err > 0.5     # the restriction to the vehicle's axis does the work
+
+
 def test_jump_parameters_are_validated():
     for name, val in (("est_jump_q", 0.5), ("est_jump_level", 0.0), ("est_jump_window", -1.0),
                       ("est_jump_hold", float("nan"))):

@@ -85,11 +85,11 @@ PAPER_GAINS: dict[str, float] = {
     # the actuator known to the controller (issue 9): the closed-loop -3 dB bandwidth of the
     # winch drive's torque response, Hz (0 = the paper's ideal torque source sat(u), eq. 2)
     "act_bw": 0.0,
-    # jump detection (lever est_jump; issue 9): while the running mean of an axis' normalised
-    # position innovation exceeds est_jump_level, its disturbance intensity est_q is multiplied
-    # by est_jump_q (the weight then decays with est_jump_hold), running mean over
-    # est_jump_window, s
-    "est_jump_q": 100.0, "est_jump_level": 0.8, "est_jump_window": 0.02, "est_jump_hold": 0.2,
+    # jump detection (lever est_jump; issue 9): while the running mean (over est_jump_window,
+    # s) of the vehicle's normalised position innovation, less its baseline, exceeds
+    # est_jump_level standard deviations, est_q2 is multiplied by est_jump_q (the weight then
+    # decays with est_jump_hold, s)
+    "est_jump_q": 100.0, "est_jump_level": 5.0, "est_jump_window": 0.02, "est_jump_hold": 0.2,
 }
 PAPER_LEVERS: dict[str, bool] = {"true_chain": False, "exact_derivatives": False,
                                  "sampled_do_rate": False, "clamp_integral": False, "aw_start": False,
@@ -128,9 +128,9 @@ _TUNED_COMMON = {
     # the angles scaled by an online estimate of R_true / R (a radius off by 20 % made the
     # known model's cable deformations wrong by metres: divergence under mismatch)
     "est_adaptive": True, "est_do_rate": True, "est_radius": True,
-    # D10 (issue 9, jump detection): the disturbance steps of Case 2 (d2 by 2.8 m/s^2 at t = 15 s)
+    # D10 (issue 9, jump detection): Case 2's disturbance step (d2 by 2.8 m/s^2 at t = 15 s)
     # met the filter's low disturbance bandwidth (q2 = 0.01, chosen for the noise rows'
-    # torque): the axis' intensity times est_jump_q = 100 while its innovations show a jump
+    # torque): q2 times est_jump_q = 100 while the vehicle's innovations show a step
     "est_jump": True,
     # q2 = 0.01 on the vehicle's axis (0.05 before): sensors slower than the controller
     # leave the vehicle's axis to fewer or older samples, and 0.05 made the torque noise
@@ -241,10 +241,10 @@ LEVER_DOC = {
                   "estimate of R_true / R (normalised gradient on the estimator's d2_hat with "
                   "the regressor d(F1 - F2)/dR / (M + dM)), so that the known model's cable "
                   "deformations hold for a winch and wheel radius off the nominal (lever)",
-    "est_jump": "with state_estimator: detect jumps of the disturbances (the running mean of "
-                "an axis' normalised position innovation over est_jump_window above "
-                "est_jump_level) and raise that axis' disturbance intensity by est_jump_q "
-                "while one lasts (lever)",
+    "est_jump": "with state_estimator: detect steps of the vehicle's disturbance d2 (the "
+                "running mean of its normalised position innovation over est_jump_window, "
+                "less its baseline, above est_jump_level) and raise the vehicle axis' "
+                "disturbance intensity est_q2 by est_jump_q while one lasts (lever)",
     "state_estimator": "filter the measured x1..x6 by the extended-state Kalman filter on the "
                        "known model (cdv_state_estimator) before the chain (lever; paper = false)",
 }
@@ -272,13 +272,13 @@ for _i in (2, 4, 6):
                               f"uncertainty of x{_i}'), (m/s3)^2 s or (rad/s3)^2 s: sets the "
                               f"disturbance bandwidth (q / (sigma_rate^2 dt))^(1/4)")
 GAIN_DOC.update({
-    "est_jump_q": "with est_jump: factor (>= 1) of an axis' disturbance intensity est_q while a "
-                  "jump of its disturbance is detected (faster d_hat through steps, the design "
+    "est_jump_q": "with est_jump: factor (>= 1) of the vehicle axis' disturbance intensity "
+                  "est_q2 while a step of d2 is detected (faster d_hat through steps, the design "
                   "bandwidth, and so the torque noise, in between)",
-    "est_jump_level": "with est_jump: the detection threshold on the running mean of the axis' "
-                      "position innovation divided by its noise level (dimensionless; white "
-                      "innovations give a mean of standard deviation sqrt(g / (2 - g)), "
-                      "g = dt / est_jump_window)",
+    "est_jump_level": "with est_jump: the detection threshold, in standard deviations of the "
+                      "running mean of white innovations (sqrt(g / (2 - g)), g = dt / "
+                      "est_jump_window), on the vehicle's normalised position innovation's "
+                      "running mean minus its 0.2 s baseline",
     "est_jump_window": "with est_jump: time constant of that running mean, s",
     "est_jump_hold": "with est_jump: the fast gains' weight decays with this time constant "
                      "after the last detection, s",

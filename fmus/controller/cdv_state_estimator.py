@@ -281,6 +281,18 @@ def _model_f(acc, tau_s, d2, d4, d6, r2, r4, r6):
 #: below it the gains pass the measurement through already (the noise-free case, where the
 #: innovations are the model's one-step error and not noise)
 JUMP_MIN_SIGMA = 1.0e-6
+#: jump detection: time constant of the baseline mean of the normalised innovations (what a
+#: bias or a slow model error leaves in them), s
+JUMP_BASELINE = 0.2
+#: jump detection needs the position noise level at least this fraction of the position's
+#: resolution (the smallest change seen between samples): below it the error is rounding,
+#: correlated from sample to sample, not white noise
+JUMP_QUANTUM_RATIO = 0.5
+#: the axes with jump detection: the vehicle's (d2 enters the tracked x1 through two
+#: integrators). The winch axis carries the drive's unmodelled dynamics (behind the hydraulic
+#: winch its innovations fired the detector 99.6 % of the time) and, with the wheel, only adds
+#: divergence risk: boosted behind a 1 mm-quantized vehicle position Case 2 diverged
+JUMP_AXES = (0,)
 
 #: latency: the estimate's bandwidth from a channel of latency D at most 1 / (this * D)
 LATENCY_MARGIN = 4.0
@@ -425,6 +437,9 @@ class StateEstimator:
         # position innovation, the weight of the fast gains, the position noise level the
         # gains count (set with the gains) and the fast gains (made when a jump first shows)
         self.jump_mean = [0.0, 0.0, 0.0]
+        self.jump_base = [0.0, 0.0, 0.0]   # the baseline mean (a bias, a slow model error)
+        self._jump_ylast = [None, None, None]   # the last fresh position (measurement units)
+        self._jump_quantum = [math.inf] * 3     # the smallest change seen between its samples
         self.jump = [0.0, 0.0, 0.0]
         self._jump_sigma = [0.0, 0.0, 0.0]
         self._K_fast: Optional[list] = None
@@ -621,34 +636,55 @@ class StateEstimator:
         self._m_prev = m_now
 
     def _detect_jump(self, y, dt, fresh) -> None:
-        """Jump detection (lever est_jump): a step of an axis' disturbance d_j (Case 2's
-        switch at t = 15 s moves d2 by 2.8 m/s^2) leaves the filter's position innovations
+        """Jump detection (lever est_jump): a step of the vehicle's disturbance d2 (Case 2's
+        switch at t = 15 s moves it by 2.8 m/s^2) leaves the filter's position innovations
         nu = y_pos - x_hat_pos (at the sample instant) of one sign, growing as d t^2 / 2, where
         a filter tuned for the noise rows (a low disturbance bandwidth) needs 0.1-0.2 s to
-        follow. Per axis, at its fresh position samples: the running mean of nu / sigma
-        (sigma the position noise level the gains count) over est_jump_window; while its
-        magnitude exceeds est_jump_level the axis is corrected with the gains of the intensity
-        q_j * est_jump_q (weight 1), the weight decaying with est_jump_hold afterwards
-        (correct blends the gains). For white innovations the mean has the standard deviation
-        sqrt(g / (2 - g)), g = dt / window (0.16 at 1 ms and 20 ms): the level 0.8 is 5 of
-        them; a position sampled every N steps (held in between) updates the mean at its
-        samples with g = N dt / window. Off on an axis whose noise level is below
-        JUMP_MIN_SIGMA. Classical maneuver detection of target tracking (adaptive process
-        noise, Bar-Shalom), on the signed mean rather than the sum of squares so that a step
-        shows within a few samples. In the measurement's units times scale, as `correct`."""
+        follow. At each fresh position sample: nu / sigma (sigma the position noise level the
+        gains count), its running mean over est_jump_window (g = dt / window) minus its
+        baseline mean over JUMP_BASELINE (what a bias or a slow model error leaves in it);
+        while that exceeds est_jump_level standard deviations of the mean of white
+        innovations, sqrt(g / (2 - g)) (0.16 at 1 ms and 20 ms), the axis is corrected with
+        the gains of the intensity q * est_jump_q (weight 1), the weight decaying with
+        est_jump_hold afterwards (`correct` blends the gains). Classical maneuver detection of
+        target tracking (adaptive process noise, Bar-Shalom), on the signed mean so that a
+        step shows within a few samples. Left alone (each measured to raise the torque or
+        diverge in the loop otherwise): the axes other than JUMP_AXES, a position below
+        JUMP_MIN_SIGMA (noise-free: the gains pass it through already), a position held
+        between samples, a position whose noise level is under JUMP_QUANTUM_RATIO of its
+        resolution (the smallest change seen between samples: rounding, not white noise).
+        In the measurement's units times scale, as `correct`."""
         g1 = dt / self.jump_window
+        gb1 = dt / JUMP_BASELINE
         decay = math.exp(-dt / self.jump_hold)
         lag, xp, sc = self.lag, self.x, self.scale
-        for j, (ip, _) in enumerate(AXES):
+        L = self.jump_level
+        for j in JUMP_AXES:
+            ip = AXES[j][0]
             sig = self._jump_sigma[j]
-            if sig >= JUMP_MIN_SIGMA and (fresh is None or fresh[ip]):
+            hit = False
+            if fresh is None or fresh[ip]:
+                # the smallest change between samples: a converter's resolution
+                yl = self._jump_ylast[j]
+                if yl is not None:
+                    dy = abs(sc[ip] * (y[ip] - yl))
+                    if 0.0 < dy < self._jump_quantum[j]:
+                        self._jump_quantum[j] = dy
+                self._jump_ylast[j] = y[ip]
+            # (a position held between samples is left alone: a 100 Hz suite's fast gains of
+            # the 10 ms period made Case 2 diverge; so is a position whose error is mostly its
+            # resolution, not white: a 1 mm encoder's correlated rounding fired the detector
+            # and Case 2 diverged)
+            if (sig >= JUMP_MIN_SIGMA and (fresh is None or fresh[ip])
+                    and self.hold[ip] < 0.25 and sig >= JUMP_QUANTUM_RATIO * self._jump_quantum[j]):
                 nu = (sc[ip] * y[ip] - (xp[ip] - lag[ip])) / sig
-                g = g1 * self._period(ip)
-                g = 1.0 if g > 1.0 else g
-                self.jump_mean[j] += g * (nu - self.jump_mean[j])
-            mj = self.jump[j] * decay
-            if abs(self.jump_mean[j]) > self.jump_level:
-                mj = 1.0
+                g = 1.0 if g1 > 1.0 else g1
+                gb = 1.0 if gb1 > 1.0 else gb1
+                ms = self.jump_mean[j] = self.jump_mean[j] + g * (nu - self.jump_mean[j])
+                mb = self.jump_base[j] = self.jump_base[j] + gb * (nu - self.jump_base[j])
+                e = ms - mb
+                hit = e * e > L * L * (g / (2.0 - g) if g < 1.0 else 1.0)
+            mj = 1.0 if hit else self.jump[j] * decay
             self.jump[j] = mj if mj > 1e-3 else 0.0
 
     def adaptive_gains(self, dt: float, boost: float = 1.0) -> list:
