@@ -213,11 +213,9 @@ def runs():
 #: 9.218e-3, 1.044e-2, 1.892e-2, 4.963e-4, 1.213e-2; with the fixed-gain estimator 5.20e-4,
 #: 1.220e-2, 1.26e-2, 2.506e-2, 8.10e-4, 1.443e-2; before any estimator 1.11e-4, 9.60e-3,
 #: 1.258e-2, 2.501e-2, 1.54e-4, 1.356e-2)
-#: (lambda2 = 250 since D10; with lambda2 = 100 3.026e-4, 9.224e-3, 1.045e-2, 1.894e-2, 5.005e-4,
-#: 1.210e-2: A-BTSMC has no chain observer)
-TUNED_MAX_Z1 = {("IBTSMC", 1): 2.577e-4, ("IBTSMC", 2): 9.448e-3,
+TUNED_MAX_Z1 = {("IBTSMC", 1): 3.026e-4, ("IBTSMC", 2): 9.224e-3,
                 ("ABTSMC", 1): 1.045e-2, ("ABTSMC", 2): 1.894e-2,
-                ("IBC", 1): 4.408e-4, ("IBC", 2): 1.208e-2}
+                ("IBC", 1): 5.005e-4, ("IBC", 2): 1.210e-2}
 
 
 @pytest.mark.parametrize("kind,case", sorted(TUNED_MAX_Z1))
@@ -279,13 +277,10 @@ def test_analyze_pins_the_modes():
     # exact derivatives, without D3 (issue 9); the estimator is not in the linearisation (the
     # nested finite differences gave -2.57 +- 12.3j with D3 at a step of 1e-4 s and an
     # unstable loop at 1e-6 s: an artefact of differencing inside the Jacobian)
-    # (lambda2 = 250 since D10; with lambda2 = 100 the slowest damped mode was real, -8.245, and
-    # the first complex pair -8.68 +- 4.51j)
     r, i = tuned["slowest_damped"]
-    assert r == pytest.approx(-6.903, abs=0.05) and abs(i) == pytest.approx(4.929, abs=0.05)
-    pairs = sorted({(round(e[0], 3), round(abs(e[1]), 3)) for e in tuned["eigenvalues"]
-                    if abs(e[1]) > 1.0 and e[0] < -1.0})
-    assert pairs[0][0] == pytest.approx(-31.33, abs=0.05) and pairs[0][1] == pytest.approx(20.82, abs=0.05)
+    assert r == pytest.approx(-8.245, abs=0.05) and abs(i) < 1e-6
+    pair = [e for e in tuned["eigenvalues"] if abs(e[1]) > 1.0 and e[0] < -1.0][0]
+    assert pair[0] == pytest.approx(-8.68, abs=0.05) and abs(pair[1]) == pytest.approx(4.51, abs=0.05)
 
 
 def test_measured_tau_s_option_equals_the_internal_saturation_when_they_agree():

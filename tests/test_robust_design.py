@@ -471,14 +471,17 @@ def _quantized_case2(t_end):
     return res.status, err
 
 
-def test_a_coarse_encoder_on_the_vehicle_stays_bounded():
-    """A 1 mm encoder's rounding is correlated from sample to sample, not white: the jump
-    detector leaves such a position alone (JUMP_QUANTUM_RATIO). With the detector on every
-    axis and lambda2 = 100 (an earlier version) this run diverged after 12 s; now 1.54 cm over
-    [5, 20] s (at 238 N.m RMS: poor, the 1 mm steps reach the torque, but bounded). The full
-    20 s: the divergence came late."""
+def test_jump_detection_leaves_a_coarse_encoder_alone(monkeypatch):
+    """A 1 mm encoder's rounding is correlated from sample to sample, not white. With the
+    detector on every axis (an earlier version) Case 2 diverged after 12 s (with or without
+    the resolution guard); on the vehicle's axis with the guard (the default) the run equals
+    the run without detection (1.99 cm, 238 N.m RMS: poor, but bounded). The full 20 s: the
+    divergence comes late."""
     st, err = _quantized_case2(20.0)
     assert st == "ok" and err < 0.03
+    monkeypatch.setattr(se, "JUMP_AXES", (0, 1, 2))
+    st, err = _quantized_case2(20.0)
+    assert st != "ok" or err > 0.5     # the restriction to the vehicle's axis does the work
 
 
 def test_jump_parameters_are_validated():

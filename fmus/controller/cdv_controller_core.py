@@ -113,11 +113,7 @@ _TUNED_COMMON = {
     # it differentiates measurement noise (the loop diverges with noisy sensors)
     "shaping_T": 0.5,            # D4: prescribed smooth transient from x(0) = 0
     # D5: gains of the tuned chain (linearised loop: poles -k1, -k2, -k3, -tau, -lambda)
-    "k1": 15.0, "k2": 8.0, "k3": 15.0, "tau": 15.0, "lambda": 30.0,
-    # lambda2 = 250 (100 until D10): with the jump detection, 250 brings realistic Case 2 under
-    # its 4 cm (3.79-3.95 cm, seeds 1-4; 100: 4.08-4.23) and keeps the noise rows' torque under
-    # 100 N.m (88 / 93 N.m; 300: 101 N.m in Case 2) and ideal Case 2 under 1 cm (0.945 cm)
-    "lambda2": 250.0,
+    "k1": 15.0, "k2": 8.0, "k3": 15.0, "tau": 15.0, "lambda": 30.0, "lambda2": 100.0,
     # D6 (issue 9): the chain (and its own observers) see the extended-state Kalman filter's
     # estimate of x; d_i a random walk of intensity 0.1 (error poles -10, -21.9 +- 23j 1/s for
     # the design noise 1 mm, 1 cm/s at 1 ms). estimator_do (the chain's observers replaced by
