@@ -48,7 +48,7 @@ def test_act_bw_scales_the_inner_loops_by_the_cascade_rule():
     # measured 1.97 cm
     ("case2_hydraulic", "ABTSMC", (14.5, 15.4), 0.03),
     # realistic Case 2 through the switch: bounded (diverged before the observers' rate weight
-    # counted the slow DVL; 5.96 cm before the jump detection, est_jump); 4.18 cm there, over
+    # counted the slow DVL; 5.96 cm before the jump detection, est_jump); 4.23 cm there, over
     # the row's 4 cm (docs/robustness.md)
     ("case2_realistic", None, (14.5, 16.0), 0.05),
 ])
