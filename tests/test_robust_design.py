@@ -489,3 +489,18 @@ def test_jump_parameters_are_validated():
                       ("est_jump_hold", float("nan"))):
         with pytest.raises(ValueError, match=name):
             cc.make_controller("IBTSMC", "tuned", **{name: val})
+
+
+def test_case2_behind_sensors_finer_than_row_2_stays_bounded():
+    """The noise curve's low end, Case 2 through the 15 s switch behind 3 % of the row-2 noise
+    (30 um, 0.3 mm/s, ...): the gains pass more of the measurement through, and a faster
+    chain observer that met every table row (lambda2 = 250) diverged here from 15.46 s on
+    (200 m). Default: bounded, 1.19 cm over [10, 20] s in `cdvsim robustness`."""
+    from cdvsim.master import run_cmd
+    sets = [f"sensors.sigma{i + 1}={0.03 * s}" for i, s in enumerate(rh.ISSUE_SIGMA)]
+    prep = run_cmd.shorten(run_cmd.prepare("case2_sensors", None, None, sets), 16.0)
+    res = run_cmd.execute(prep, "monolithic")
+    col = res.columns.index("plant.x1")
+    err = max(abs(r[col] - cc.reference(t, 2)[0]) for t, r in zip(res.times, res.rows)
+              if t >= 14.5)
+    assert res.status == "ok" and err < 0.03
