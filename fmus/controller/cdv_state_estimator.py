@@ -557,7 +557,7 @@ class StateEstimator:
             self._K_fast = None
             self._K_dt = dt
         if self.jump_q > 1.0 and self._K_fast is None and max(self.jump) > 0.0:
-            self._K_fast = (self.adaptive_gains(dt, self.jump_q) if self.adaptive
+            self._K_fast = (self.adaptive_gains(dt, self.jump_boost()) if self.adaptive
                             else self.gains(dt, self.jump_q))
 
     def _shift_increments(self, x_post, x_prior, dt) -> list:
@@ -686,6 +686,17 @@ class StateEstimator:
                 hit = e * e > L * L * (g / (2.0 - g) if g < 1.0 else 1.0)
             mj = 1.0 if hit else self.jump[j] * decay
             self.jump[j] = mj if mj > 1e-3 else 0.0
+
+    def jump_boost(self) -> float:
+        """The factor of q of the fast gains: jump_q at or below the design position noise
+        sigma_pos, falling with the square of the measured level above it (the vehicle axis',
+        as the gains count it), at least 1. A 100-fold q behind ten times the row-2 noise (1 cm)
+        made Case 2 diverge; there the factor is 1."""
+        sig = self._jump_sigma[JUMP_AXES[0]]
+        if sig <= self.sigma_pos:
+            return self.jump_q
+        b = self.jump_q * (self.sigma_pos / sig) ** 2
+        return b if b > 1.0 else 1.0
 
     def adaptive_gains(self, dt: float, boost: float = 1.0) -> list:
         """[K_axis] interpolated at the measured noise level (table cached per process), for
