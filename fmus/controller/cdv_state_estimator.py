@@ -653,7 +653,8 @@ class StateEstimator:
         JUMP_MIN_SIGMA (noise-free: the gains pass it through already), a position held
         between samples, a position whose noise level is under JUMP_QUANTUM_RATIO of its
         resolution (the smallest change seen between samples: rounding, not white noise).
-        In the measurement's units times scale, as `correct`."""
+        The fast gains' factor of q falls above the design noise (`jump_boost`). In the
+        measurement's units times scale, as `correct`."""
         g1 = dt / self.jump_window
         gb1 = dt / JUMP_BASELINE
         decay = math.exp(-dt / self.jump_hold)
