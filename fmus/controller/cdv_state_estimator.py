@@ -57,9 +57,10 @@ Case 2) as a velocity error, and the loop diverged.
 
 Jump detection (`jump_q` > 1, the controllers' lever est_jump): the disturbance intensities
 are set for steady noise, so a step of a disturbance (Case 2's switch) is followed only in
-0.1-0.2 s. Per axis the running mean of the normalised position innovation shows such a step
-within a few samples; while it exceeds `jump_level` the axis is corrected with the gains of
-q * jump_q, the weight decaying with `jump_hold` afterwards (`_detect_jump`).
+0.1-0.2 s. On the vehicle's axis (JUMP_AXES) the running mean of the normalised position
+innovation, less its baseline, shows such a step within a few samples; while it exceeds
+`jump_level` standard deviations of white innovations the axis is corrected with the gains of
+q * `jump_boost()`, the weight decaying with `jump_hold` afterwards (`_detect_jump`).
 
 Pure Python floats, no numpy (it runs inside an FMU); unique file name across the project's
 FMUs (PythonFMU #228).
@@ -341,7 +342,7 @@ class StateEstimator:
                  q_acc: float, q_dist: Sequence[float], order: int = 1,
                  h_internal: float = 1e-3, adaptive: bool = False, window: float = 0.1,
                  delays: Sequence[float] = (0.0,) * 6, jump_q: float = 1.0,
-                 jump_level: float = 0.8, jump_window: float = 0.02, jump_hold: float = 0.2):
+                 jump_level: float = 5.0, jump_window: float = 0.02, jump_hold: float = 0.2):
         for name, v in (("sigma_pos", sigma_pos), ("sigma_rate", sigma_rate),
                         ("window", window)):
             if not (math.isfinite(v) and v > 0.0):
@@ -397,7 +398,7 @@ class StateEstimator:
                 _GAIN_CACHE.clear()
             _GAIN_CACHE[key] = K
         if boost == 1.0 and self.jump_q > 1.0:
-            for j in range(3):
+            for j in JUMP_AXES:
                 vp = self.latency_floor(j, key[0])[0]
                 self._jump_sigma[j] = math.sqrt(vp) if vp > self.sigma_pos ** 2 else self.sigma_pos
         return K
@@ -557,8 +558,9 @@ class StateEstimator:
             self._K_fast = None
             self._K_dt = dt
         if self.jump_q > 1.0 and self._K_fast is None and max(self.jump) > 0.0:
-            self._K_fast = (self.adaptive_gains(dt, self.jump_boost()) if self.adaptive
-                            else self.gains(dt, self.jump_q))
+            boost = self.jump_boost()
+            self._K_fast = (self.adaptive_gains(dt, boost) if self.adaptive
+                            else self.gains(dt, boost))
 
     def _shift_increments(self, x_post, x_prior, dt) -> list:
         """Sensor latency: record this step's model increment, update each channel's sum over
