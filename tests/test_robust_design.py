@@ -459,29 +459,58 @@ def test_jump_detection_is_off_on_noise_free_measurements():
 
 def _quantized_case2(t_end):
     """Case 2 behind the row-2 noise with the vehicle position from a 1 mm encoder without
-    noise (sensors.sigma1 = 0, quantum1 = 1 mm), monolithic: (status, max |x1 - x1d| from
-    5 s on)."""
+    noise (sensors.sigma1 = 0, quantum1 = 1 mm), monolithic: (status, max |x1 - x1d| and RMS
+    tau_s over the window, the second half of the run)."""
     from cdvsim.master import run_cmd
     prep = run_cmd.prepare("case2_sensors", None, None,
                            ["sensors.sigma1=0", "sensors.quantum1=1e-3"])
     res = run_cmd.execute(run_cmd.shorten(prep, t_end), "monolithic")
-    col = res.columns.index("plant.x1")
-    err = max((abs(r[col] - cc.reference(t, 2)[0]) for t, r in zip(res.times, res.rows)
-               if t >= 5.0), default=math.inf)
-    return res.status, err
+    s = run_cmd.summary(prep, res, "monolithic")
+    return res.status, s["errors"]["x1_true"]["max_abs"], s["tau_s_rms"]
 
 
-def test_jump_detection_leaves_a_coarse_encoder_alone(monkeypatch):
-    """A 1 mm encoder's rounding is correlated from sample to sample, not white. With the
-    detector on every axis (an earlier version) Case 2 diverged after 12 s (with or without
-    the resolution guard); on the vehicle's axis with the guard (the default) the run equals
-    the run without detection (1.99 cm, 238 N.m RMS: poor, but bounded). The full 20 s: the
-    divergence comes late."""
-    st, err = _quantized_case2(20.0)
-    assert st == "ok" and err < 0.03
-    monkeypatch.setattr(se, "JUMP_AXES", (0, 1, 2))
-    st, err = _quantized_case2(20.0)
-    assert st != "ok" or err > 0.5     # the restriction to the vehicle's axis does the work
+def test_a_coarse_encoder_is_counted_with_its_resolution(monkeypatch):
+    """A noise-free 1 mm encoder on the vehicle: its rounding is correlated, not white, and the
+    second-difference monitor alone counts it as about 0.3 mm of noise, for which the gains
+    are too fast: 1.99 cm at 238 N.m RMS over [10, 20] s (Case 1: 323 N.m). Counted with at
+    least one resolution of noise (RESOLUTION_FLOOR, the smallest change seen): 1.74 cm at
+    64 N.m, within the noise rows' 100 N.m (Case 1: 0.127 cm, 50 N.m). Without the floor
+    the jump detector also reads the rounding as a step and the run fails (with detection on
+    the vehicle's axis only; the floor replaced an earlier guard of the detector that gave
+    the 238 N.m)."""
+    st, err, tau = _quantized_case2(20.0)
+    assert st == "ok" and err < 0.02 and tau < 100.0
+    monkeypatch.setattr(se, "RESOLUTION_FLOOR", 0.0)
+    st, err, tau = _quantized_case2(20.0)
+    assert st != "ok" or tau > 150.0      # the floor does the work
+
+
+def test_the_resolution_is_found_on_quantized_channels_only():
+    """StateEstimator.resolution: a position rounded to 1 mm moving at 0.3 m/s (changes of 0
+    and 1 mm at 1 kHz) and a rate rounded to 0.01 rad/s held for 10 ms between samples: their
+    quanta (to 1e-9). Continuous channels, noise-free and moving steadily (changes of 0.2 mm
+    per sample, which a smallest-change rule took for a 0.2 mm quantum; or at constant
+    acceleration, whose second differences are all 2e-7 m) or noisy: none (inf).
+    The counted position variance is then at least (1 mm)^2."""
+    p = pm.PlantParams()
+    est = se.StateEstimator(p, 1e-3, 1e-2, 0.0, (0.01, 0.05, 0.05), adaptive=True)
+    est.reset([0.0] * 6)
+    rng = np.random.default_rng(3)
+    held = 0.0
+    for k in range(2000):
+        t = k * H
+        if k % 10 == 0:
+            held = round((0.3 + 0.05 * math.sin(3.0 * t)) / 0.01) * 0.01
+        y = [round(0.3 * t / 1e-3) * 1e-3, 0.2 + 1e-3 * rng.standard_normal(),
+             0.2 * t, held, 0.1 * t * t, 0.2 * t + 1e-4 * rng.standard_normal()]
+        post = est.correct(y)
+        est.predict(post, 0.0, H, y=y)
+    res = est.resolution
+    assert res[0] == pytest.approx(1e-3, rel=1e-9) and res[3] == pytest.approx(1e-2, rel=1e-9)
+    assert res[1] == res[4] == res[5] == math.inf
+    assert res[2] == math.inf or res[2] < 1e-15   # constant speed: the floats' own rounding
+    vp, _, _ = est.counted_variances(0, H)
+    assert vp >= (1e-3) ** 2 * (1.0 - 1e-12)
 
 
 def test_jump_parameters_are_validated():

@@ -55,6 +55,13 @@ estimates alone, so a correction is not applied twice). A 50 ms-old DVL velocity
 the current estimate instead reads the vehicle's acceleration over 50 ms (up to 0.13 m/s in
 Case 2) as a velocity error, and the loop diverged.
 
+Resolution (`resolution`, RESOLUTION_FLOOR): a quantized channel (an encoder without noise)
+rounds the signal to multiples of its quantum q; the rounding error is correlated from sample
+to sample, and the second-difference monitor counts a noise-free 1 mm encoder as about 0.3 mm
+of white noise, for which the gains are too fast (238-323 N.m RMS torque noise). The quantum
+is found from the samples (`_find_resolution`: the second differences of a quantized signal
+are multiples of q) and a channel's counted noise level is at least q.
+
 Jump detection (`jump_q` > 1, the controllers' lever est_jump): the disturbance intensities
 are set for steady noise, so a step of a disturbance (Case 2's switch) is followed only in
 0.1-0.2 s. On the vehicle's axis (JUMP_AXES) the running mean of the normalised position
@@ -285,14 +292,28 @@ JUMP_MIN_SIGMA = 1.0e-6
 #: jump detection: time constant of the baseline mean of the normalised innovations (what a
 #: bias or a slow model error leaves in them), s
 JUMP_BASELINE = 0.2
-#: jump detection needs the position noise level at least this fraction of the position's
-#: resolution (the smallest change seen between samples): below it the error is rounding,
-#: correlated from sample to sample, not white noise
-JUMP_QUANTUM_RATIO = 0.5
+#: a channel's noise level, as the gains count it, is at least this many times its
+#: resolution (`StateEstimator.resolution`): a quantizer's rounding error is
+#: correlated from sample to sample, not white, and the second-difference monitor counts a
+#: noise-free 1 mm encoder as about 0.3 mm of white noise, for which the gains are four times
+#: too fast (323 / 238 N.m RMS in Cases 1 / 2; 50 / 63 N.m with the floor). One resolution
+#: also keeps the rounding (at most half of it) below the jump detector's threshold (its
+#: normalised running mean stays under 0.5, the threshold is 0.8 at 20 ms); half of it fired
+#: the detector on the 1 mm encoder and Case 2 diverged
+RESOLUTION_FLOOR = 1.0
+#: a channel's resolution is taken as found once the smallest non-zero second difference of
+#: its samples has recurred this many times (to RESOLUTION_RTOL): a quantized signal's second
+#: differences are multiples of its quantum, a continuous signal's take no value twice
+RESOLUTION_COUNT = 10
+RESOLUTION_RTOL = 1e-6
+#: a second difference within this many double-precision epsilons of the value counts as 0
+#: (1.156 - 1.155 is 0.0010000000000000009 in floats)
+ZERO_ULPS = 64 * 2.0 ** -52
 #: the axes with jump detection: the vehicle's (d2 enters the tracked x1 through two
 #: integrators). The winch axis carries the drive's unmodelled dynamics (behind the hydraulic
 #: winch its innovations fired the detector 99.6 % of the time) and, with the wheel, only adds
-#: divergence risk: boosted behind a 1 mm-quantized vehicle position Case 2 diverged
+#: divergence risk (behind a 1 mm-quantized vehicle position, before RESOLUTION_FLOOR, Case 2
+#: diverged with detection on every axis)
 JUMP_AXES = (0,)
 
 #: latency: the estimate's bandwidth from a channel of latency D at most 1 / (this * D)
@@ -423,6 +444,14 @@ class StateEstimator:
         self._n_pred = 0
         self._y_last: Optional[list] = None   # the raw measurement of the last sample
         self.hold = [0.0] * 6   # running fraction of samples that repeat the previous one
+        # per channel the resolution found (see RESOLUTION_FLOOR; inf: none, a continuous
+        # signal) and its search: the last change, the smallest non-zero second difference
+        # so far, how often it recurred and how often the second difference was 0
+        self.resolution = [math.inf] * 6
+        self._res_dy: list = [None] * 6
+        self._res_min = [math.inf] * 6
+        self._res_n = [0] * 6
+        self._res_zero = [0] * 6
         # the factor between the filter's coordinates and the measurement (x = scale * y per
         # channel; the controller's est_radius scales the angles): the monitor works on the
         # measurement itself, so that a moving scale is not read as noise
@@ -439,8 +468,6 @@ class StateEstimator:
         # gains count (set with the gains) and the fast gains (made when a jump first shows)
         self.jump_mean = [0.0, 0.0, 0.0]
         self.jump_base = [0.0, 0.0, 0.0]   # the baseline mean (a bias, a slow model error)
-        self._jump_ylast = [None, None, None]   # the last fresh position (measurement units)
-        self._jump_quantum = [math.inf] * 3     # the smallest change seen between its samples
         self.jump = [0.0, 0.0, 0.0]
         self._jump_sigma = [0.0, 0.0, 0.0]
         self._K_fast: Optional[list] = None
@@ -532,6 +559,7 @@ class StateEstimator:
                 g = dt / self.window
                 g = 1.0 if g > 1.0 else g
                 self.hold = [h + g * ((0.0 if f else 1.0) - h) for h, f in zip(self.hold, fresh)]
+                self._find_resolution(y, last)
             self._y_last = y
         m_now = None
         if self._has_delay:
@@ -561,6 +589,45 @@ class StateEstimator:
             boost = self.jump_boost()
             self._K_fast = (self.adaptive_gains(dt, boost) if self.adaptive
                             else self.gains(dt, boost))
+
+    def _find_resolution(self, y, last) -> None:
+        """The channels' resolutions (a converter's quantum q, measurement units). A quantized
+        signal changes by multiples of q, so its second differences
+        s_k = (y_k - y_k-1) - (y_k-1 - y_k-2) are multiples of q: 0 and +-q recur (a 1 mm
+        encoder at 0.3 m/s: changes of 0 and 1 mm; held between samples the same). The
+        resolution is q once the smallest non-zero |s| has recurred and s = 0 has occurred
+        RESOLUTION_COUNT times each, every |s| since a multiple of it; an |s| that is not one
+        starts the search again. A continuous signal's second differences are no multiples of
+        one value (noise), or never 0 (a smooth motion's a dt^2): no resolution (inf). (The
+        smallest change itself is no quantum: a precise signal moving steadily changes by its
+        speed times dt at every sample.)"""
+        dys, mins, ns, zs, res = (self._res_dy, self._res_min, self._res_n, self._res_zero,
+                                  self.resolution)
+        tol = RESOLUTION_RTOL
+        N = RESOLUTION_COUNT
+        for c in range(6):
+            dy = y[c] - last[c]
+            dp = dys[c]
+            dys[c] = dy
+            if dp is None:
+                continue
+            e = abs(dy - dp)
+            m = mins[c]
+            if e <= ZERO_ULPS * abs(y[c]):   # 0 but for the floats' rounding of q's multiples
+                zs[c] += 1
+            elif e < m * (1.0 - tol):     # a new smallest: the search starts on it
+                mins[c], ns[c], zs[c], res[c] = e, 1, 0, math.inf
+                continue
+            else:
+                k = e / m
+                r = float(round(k))
+                if abs(k - r) > tol * r:  # no multiple: not quantized (at m)
+                    mins[c], ns[c], zs[c], res[c] = math.inf, 0, 0, math.inf
+                    continue
+                if r == 1.0:
+                    ns[c] += 1
+            if ns[c] >= N and zs[c] >= N:
+                res[c] = m
 
     def _shift_increments(self, x_post, x_prior, dt) -> list:
         """Sensor latency: record this step's model increment, update each channel's sum over
@@ -653,9 +720,8 @@ class StateEstimator:
         step shows within a few samples. Left alone (each measured to raise the torque or
         diverge in the loop otherwise): the axes other than JUMP_AXES, a position below
         JUMP_MIN_SIGMA (noise-free: the gains pass it through already), a position held
-        between samples, a position whose noise level is under JUMP_QUANTUM_RATIO of its
-        resolution (the smallest change seen between samples: rounding, not white noise).
-        The fast gains' factor of q falls above the design noise (`jump_boost`). In the
+        between samples. (A quantized position is counted with at least one resolution of
+        noise, RESOLUTION_FLOOR, which keeps its rounding below the threshold.) The fast gains' factor of q falls above the design noise (`jump_boost`). In the
         measurement's units times scale, as `correct`."""
         g1 = dt / self.jump_window
         gb1 = dt / JUMP_BASELINE
@@ -666,20 +732,10 @@ class StateEstimator:
             ip = AXES[j][0]
             sig = self._jump_sigma[j]
             hit = False
-            if fresh is None or fresh[ip]:
-                # the smallest change between samples: a converter's resolution
-                yl = self._jump_ylast[j]
-                if yl is not None:
-                    dy = abs(sc[ip] * (y[ip] - yl))
-                    if 0.0 < dy < self._jump_quantum[j]:
-                        self._jump_quantum[j] = dy
-                self._jump_ylast[j] = y[ip]
             # (a position held between samples is left alone: a 100 Hz suite's fast gains of
-            # the 10 ms period made Case 2 diverge; so is a position whose error is mostly its
-            # resolution, not white: a 1 mm encoder's correlated rounding fired the detector
-            # and Case 2 diverged)
+            # the 10 ms period made Case 2 diverge)
             if (sig >= JUMP_MIN_SIGMA and (fresh is None or fresh[ip])
-                    and self.hold[ip] < 0.25 and sig >= JUMP_QUANTUM_RATIO * self._jump_quantum[j]):
+                    and self.hold[ip] < 0.25):
                 nu = (sc[ip] * y[ip] - (xp[ip] - lag[ip])) / sig
                 g = 1.0 if g1 > 1.0 else g1
                 gb = 1.0 if gb1 > 1.0 else gb1
@@ -744,7 +800,11 @@ class StateEstimator:
         N, No = self._period(ch), self._period(2 * j + 1 - which)
         f = (N if N < No else No) / N      # N_f / N_c
         c = self.scale[ch]
-        v = c * c * self.ms[ch] / 6.0 / (f * f)
+        v = self.ms[ch] / 6.0
+        q = RESOLUTION_FLOOR * self.resolution[ch]   # (inf: no resolution found)
+        if q < math.inf and q * q > v:
+            v = q * q
+        v = c * c * v / (f * f)
         if self._has_delay and dt > 0.0:
             floor = self.latency_floor(j, dt, boost)[which]
             v = floor if floor > v else v
