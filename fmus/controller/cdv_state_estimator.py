@@ -305,7 +305,7 @@ RESOLUTION_FLOOR = 1.0
 #: its samples has recurred this many times (to RESOLUTION_RTOL): a quantized signal's second
 #: differences are multiples of its quantum, a continuous signal's take no value twice
 RESOLUTION_COUNT = 10
-RESOLUTION_RTOL = 1e-6
+RESOLUTION_RTOL = 1.0e-6   # (a relative tolerance, no difference step)
 #: a second difference within this many double-precision epsilons of the value counts as 0
 #: (1.156 - 1.155 is 0.0010000000000000009 in floats)
 ZERO_ULPS = 64 * 2.0 ** -52
