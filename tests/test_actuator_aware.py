@@ -47,10 +47,10 @@ def test_act_bw_scales_the_inner_loops_by_the_cascade_rule():
     # A-BTSMC through the winch (diverged before its n_i took act_bw's scale: 1.6e4 cm);
     # measured 1.97 cm
     ("case2_hydraulic", "ABTSMC", (14.5, 15.4), 0.03),
-    # realistic Case 2 through the switch: bounded (diverged before the observers' rate weight
-    # counted the slow DVL; 5.96 cm before the jump detection, est_jump); 4.23 cm there, over
-    # the row's 4 cm (docs/robustness.md)
-    ("case2_realistic", None, (14.5, 16.0), 0.05),
+    # realistic Case 2 through the switch, the row's 4 cm (diverged before the observers' rate
+    # weight counted the slow DVL; 5.96 cm before the jump detection, est_jump; 4.22 cm
+    # before its fast observer, est_jump_lambda); measured 3.98 cm (docs/robustness.md)
+    ("case2_realistic", None, (14.5, 16.0), 0.04),
 ])
 def test_rows_through_the_winch_on_a_short_horizon(scenario, controller, window, bound, tmp_path):
     """The hydraulic Case 2 row (diverged before act_bw: 1.95e4 cm) and the realistic Case 1

@@ -119,3 +119,37 @@ def test_tape_rules_against_closed_forms():
     for x, y in ((0.3, -1.7), (-2.5, 0.4), (1.5, 2.0)):
         for got, (name, (_, d)) in zip(f([x, y]), exprs.items()):
             assert got == pytest.approx(d(x, y), rel=1e-14, abs=1e-14), name
+
+
+def test_fast_observer_set_equals_reference_and_switches_bumplessly():
+    """D10's fast observer (lambda2 * est_jump_lambda, `ChainCore.set_fast`): the chain compiled
+    for that set equals the high-precision reference of the same set, and a switch keeps
+    d2_hat at the state it is made at (phi2 moves by (lambda_old - lambda_new) xi2) while the
+    observer's rate takes the new bandwidth."""
+    snap = _states("IBTSMC", "tuned", 2, (6.0,))[0]
+    ctrl, t, x, ref, S = snap[:5]
+    core = ctrl.core
+    assert core._lams[True][2] == pytest.approx(6.0 * core._lams[False][2])
+    core.S = list(S)
+    core._tau_prev, core._dhat_rate, core.aux = snap[5], dict(snap[6]), dict(snap[7])
+    slow = core.evaluate(t, x, ref)
+    core.set_fast(True, x)
+    fast = core.evaluate(t, x, ref)
+    assert fast.value("dhat", 2) == pytest.approx(slow.value("dhat", 2), rel=1e-12, abs=1e-12)
+    j = core.idx["phi2"]
+    assert abs(fast.rates[j]) > 2.0 * abs(slow.rates[j])     # the faster observer
+    _compare((ctrl, t, x, ref, list(core.S)) + tuple(snap[5:]))
+    core.set_fast(False, x)
+    assert core.S[j] == pytest.approx(S[j], rel=1e-12)
+
+
+def test_fast_gains_are_validated():
+    with pytest.raises(ValueError, match="est_jump_lambda"):
+        cc.make_controller("IBTSMC", "tuned", est_jump_lambda=0.5)
+    with pytest.raises(ValueError, match="est_jump_lambda"):
+        cc.make_controller("IBTSMC", "tuned", est_jump_lambda=math.inf)
+    core = cc.make_controller("IBTSMC", "tuned").core
+    with pytest.raises(ValueError, match="lambda4"):   # the last step's observer does not switch
+        type(core)(core.spec, core.G, core.opt, core.rbfs, fast_gains={"lambda4": 10.0})
+    # A-BTSMC has no chain observer: nothing to switch
+    assert not cc.make_controller("ABTSMC", "tuned").core._switching

@@ -215,13 +215,30 @@ class ChainCore:
     (ADAPTIVE), k_aw, mu_aw, tau_m."""
 
     def __init__(self, spec: ChainSpec, gains: dict, options: ChainOptions,
-                 rbfs: Optional[dict] = None):
+                 rbfs: Optional[dict] = None, fast_gains: Optional[dict] = None):
+        """fast_gains: other bandwidths lambda_i of inner observers ({"lambda2": 600.0}), the
+        chain compiled for them as well; `set_fast` switches between the two sets."""
         self.spec = spec
         self.n = spec.n
         self.G = dict(gains)
         self.opt = options
         self.rbfs = rbfs or {}
         n = self.n
+        fast_gains = dict(fast_gains or {})
+        inner = {f"lambda{i}" for i in range(2, n, 2)}
+        for k, v in fast_gains.items():
+            if k not in inner or options.estimator != "IE" or not options.use_observer:
+                raise ValueError(f"fast gain {k}: only the bandwidths of inner observers "
+                                 f"({', '.join(sorted(inner))}) of the IE estimator switch")
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"fast gain {k} = {v} must be finite and > 0")
+        #: which set of observer bandwidths the chain uses (False: `gains`, True: with
+        #: fast_gains); lambda_i of each set by even step i (plain data: an FMU state)
+        self.fast = False
+        self._lams = {f: {i: float((fast_gains if f else {}).get(f"lambda{i}", self.G[f"lambda{i}"]))
+                          for i in range(2, n + 1, 2) if f"lambda{i}" in self.G}
+                      for f in (False, True)}
+        self._switching = bool(fast_gains)
         if options.estimator == "IE":
             for i in range(2, n + 1, 2):
                 if i not in self.rbfs:
@@ -255,11 +272,11 @@ class ChainCore:
         self._tau_prev = 0.0
         self._dhat_prev = None  # (t, {i: d_i_hat}) at the previous communication point
         self._dhat_rate = {}
-        self._compiled = {}
+        self._compiled = {}     # (fast, sampled) -> the compiled chain
         # advance(): the observer states (exact update), their recurrent inputs, w
-        self._phi = ([(idx[f"phi{i}"], self.G[f"lambda{i}"], idx[f"y{i}"], i)
+        self._phi = ([(idx[f"phi{i}"], idx[f"y{i}"], i)
                       for i in range(2, n + 1, 2)] if options.estimator == "IE" else [])
-        self._phi_gain = (None, [])    # (dt, [(1 - e^(-lambda dt)) / lambda]) cached
+        self._phi_gain = (None, None, [])   # (dt, fast, [(1 - e^(-lambda dt)) / lambda]) cached
         self._sampled = (options.sampled_do_rate and options.estimator == "IE"
                          and options.use_observer)
         if options.sampled_do_rate and options.uncertainty_input:
@@ -269,7 +286,7 @@ class ChainCore:
                                  and options.derivative == "exact")
         self._even_inner = tuple(range(2, n, 2))
         if self._sampled:
-            self._dhat_terms = [(i, idx[f"phi{i}"], self.G[f"lambda{i}"]) for i in range(2, n, 2)]
+            self._dhat_terms = [(i, idx[f"phi{i}"]) for i in range(2, n, 2)]
             tape = ad.Tape()
             xs = [tape.leaf(f"x{i}") for i in range(spec.n_states)]
             self._coords_fn = ad.compile_function(tape, xs, self._coords(xs), fname="coords")
@@ -280,35 +297,67 @@ class ChainCore:
                      "est": 2 * n - 1 + 2 * m, "y": 2 * n - 1 + 3 * m, "xi": 2 * n - 1 + 4 * m,
                      "f_n": 3 * n - 1 + 4 * m, "s": 3 * n + 4 * m, "u": 3 * n + 4 * m + 1,
                      "rates": 3 * n + 4 * m + 2}
+        self._est_fn = {}       # fast -> the compiled observer model (uncertainty_input)
         if self._ext_uncertainty:
-            # the observer's drive q_i = xi_{i+1} + f_i and its own model est_i = W_i'Phi_i +
-            # d_i_hat of the inner even steps, compiled on (x, S)
-            tape = ad.Tape()
-            xs = [tape.leaf(f"x{i}") for i in range(spec.n_states)]
-            Ss = [tape.leaf(f"S{j}") for j in range(self.size)]
-            xi_t = self._coords(xs)
-            fe_t = spec.f_even(xs)
-            outs = []
-            for i in self._even_inner:
-                net = self.rbfs[i]
-                jW = idx[f"W{i}"]
-                inp = spec.rbf_input(i, xs) if spec.rbf_input else xs
-                yW = RRBFNN.output(Ss[jW:jW + net.m], net.activations(inp, Ss[idx[f"y{i}"]], ad.exp))
-                outs.append(xi_t[i] + fe_t[i])
-                outs.append(yW + Ss[idx[f"phi{i}"]] + self.G[f"lambda{i}"] * xi_t[i - 1])
-            self._est_fn = ad.compile_function(tape, xs + Ss, outs, fname="observer_model")
-            self._est_lams = [(i, self.G[f"lambda{i}"]) for i in self._even_inner]
-            self._phi_pos = {i: k for k, (_, _, _, i) in enumerate(self._phi)}
-        self._function(False)
-        if ((options.sampled_do_rate or options.uncertainty_input) and options.estimator == "IE"
-                and options.derivative == "exact"):
-            self._function(True)
+            self._phi_pos = {i: k for k, (_, _, i) in enumerate(self._phi)}
+        self._two = ((options.sampled_do_rate or options.uncertainty_input)
+                     and options.estimator == "IE" and options.derivative == "exact")
+        base = self.G
+        for f in ((False, True) if self._switching else (False,)):
+            # each set's functions traced with its bandwidths (the tape folds the gains)
+            self.G = dict(base, **{f"lambda{i}": v for i, v in self._lams[f].items()})
+            self.fast = f
+            if self._ext_uncertainty:
+                self._est_fn[f] = self._observer_model()
+            self._function(False)
+            if self._two:
+                self._function(True)
+        self.G, self.fast = base, False
+
+    def _observer_model(self):
+        """The observers' drive q_i = xi_{i+1} + f_i and own model est_i = W_i'Phi_i +
+        d_i_hat of the inner even steps, compiled on (x, S) with the gains of self.G."""
+        spec, idx = self.spec, self.idx
+        tape = ad.Tape()
+        xs = [tape.leaf(f"x{i}") for i in range(spec.n_states)]
+        Ss = [tape.leaf(f"S{j}") for j in range(self.size)]
+        xi_t = self._coords(xs)
+        fe_t = spec.f_even(xs)
+        outs = []
+        for i in self._even_inner:
+            net = self.rbfs[i]
+            jW = idx[f"W{i}"]
+            inp = spec.rbf_input(i, xs) if spec.rbf_input else xs
+            yW = RRBFNN.output(Ss[jW:jW + net.m], net.activations(inp, Ss[idx[f"y{i}"]], ad.exp))
+            outs.append(xi_t[i] + fe_t[i])
+            outs.append(yW + Ss[idx[f"phi{i}"]] + self.G[f"lambda{i}"] * xi_t[i - 1])
+        return ad.compile_function(tape, xs + Ss, outs, fname="observer_model")
+
+    def lam(self, i: int) -> float:
+        """The bandwidth lambda_i (1/s) of step i's observer in the set in use."""
+        return self._lams[self.fast][i]
+
+    def set_fast(self, on: bool, x: Sequence[float]) -> None:
+        """Use the fast observer bandwidths (on) or the nominal ones, for the next output() at
+        the state x, bumplessly: each switched d_i_hat = phi_i + lambda_i xi_i keeps its value
+        at x (phi_i moves by (lambda_old - lambda_new) xi_i)."""
+        on = bool(on) and self._switching
+        if on == self.fast:
+            return
+        xi = self._coords(x)
+        old, new = self._lams[self.fast], self._lams[on]
+        S, idx = self.S, self.idx
+        for i in self._even_inner:
+            if new[i] != old[i]:
+                S[idx[f"phi{i}"]] += (old[i] - new[i]) * xi[i - 1]
+        self.fast = on
 
     # ------------------------------------------------------------------------------------
     def reset(self, t0: float, x0: Sequence[float]) -> None:
         """Initial states: adaptive terms 0, I = 0, w = 0 and the observers at
         phi_i(0) = -lambda_i xi_i(0), so that d_i_hat(0) = 0."""
         self.S = [0.0] * self.size
+        self.fast = False
         if self.opt.estimator == "IE":
             xi = self._coords(x0)
             for i in range(2, self.n + 1, 2):
@@ -470,7 +519,7 @@ class ChainCore:
     def _function(self, sampled: bool):
         """The compiled chain (see _chain) for the current gains and options; `sampled`:
         with the sampled d_hat rates in the derivatives."""
-        fn = self._compiled.get(sampled)
+        fn = self._compiled.get((self.fast, sampled))
         if fn is not None:
             return fn
         tr = _Trace(self)
@@ -483,7 +532,7 @@ class ChainCore:
                 + [res["y"][i] for i in evens] + res["xi"] + [res["f_n"], res["s"], res["u_free"]]
                 + res["rates"])
         fn = ad.compile_function(tr.tape, tr.leaves, outs, fname="chain")
-        self._compiled[sampled] = fn
+        self._compiled[(self.fast, sampled)] = fn
         return fn
 
     def reference_chain(self, t, x, ref, S, tau_prev=0.0, dhat_rate=None, aux=None,
@@ -492,8 +541,14 @@ class ChainCore:
         derivative a nested central difference of step h: the tests' independent reference
         of the compiled function. ref = (x1d, x1d', ..., x1d^(n))."""
         B = _FiniteDifference(h)
-        return self._chain(B, t, list(x), list(ref), list(S), tau_prev,
-                           dict(self.aux if aux is None else aux), dict(dhat_rate or {}), self.n)
+        base = self.G
+        self.G = dict(base, **{f"lambda{i}": v for i, v in self._lams[self.fast].items()})
+        try:
+            return self._chain(B, t, list(x), list(ref), list(S), tau_prev,
+                               dict(self.aux if aux is None else aux), dict(dhat_rate or {}),
+                               self.n)
+        finally:
+            self.G = base
 
     # ------------------------------------------------------------------------------------
     def evaluate(self, t: float, x: Sequence[float], ref, S: Optional[list] = None,
@@ -509,7 +564,7 @@ class ChainCore:
         if len(r) < n + 1:
             r += [0.0] * (n + 1 - len(r))
         dr = self._dhat_rate
-        fn = self._compiled[bool(dr) and True in self._compiled]
+        fn = self._compiled[(self.fast, bool(dr) and self._two)]
         aux = self.aux
         inputs = [t, *x, *r, *S, self._tau_prev, *[aux[a] for a in self.spec.aux_names],
                   *[dr.get(i, 0.0) for i in self._even_inner]]
@@ -557,12 +612,19 @@ class ChainCore:
                 # xi_i with phi_i advanced exactly for held inputs (gain (1 - e^{-lambda h})/
                 # lambda = rho h) and xi_i moving at q_i + Delta_i: lambda_i [(q_i + Delta_i)
                 # - rho_i (q_i + est_i)] (rho_i = 1 before the first step)
-                o = self._est_fn([*x, *self.S])
-                dt, cs = self._phi_gain
+                o = self._est_fn[self.fast]([*x, *self.S])
+                dt, fast, cs = self._phi_gain
+                lams = self._lams[self.fast]
                 rate = {}
-                for k, (i, lam) in enumerate(self._est_lams):
+                for k, i in enumerate(self._even_inner):
+                    lam = lams[i]
                     q, e = o[2 * k], o[2 * k + 1]
-                    rho = 1.0 if dt is None else cs[self._phi_pos[i]] / dt
+                    if dt is None:
+                        rho = 1.0
+                    elif fast == self.fast:
+                        rho = cs[self._phi_pos[i]] / dt
+                    else:   # the first sample after set_fast
+                        rho = (1.0 - math.exp(-lam * dt)) / (lam * dt)
                     r = lam * ((q + uncertainty[i]) - rho * (q + e))
                     rate[i] = r if rate_weight is None else rate_weight[i] * r
                 self._dhat_rate = rate
@@ -570,7 +632,8 @@ class ChainCore:
             # d_i_hat now (it depends on the observer state and xi_i only) against the last sample
             xi = self._coords_fn(x)
             S = self.S
-            now = {i: S[j] + lam * xi[i - 1] for i, j, lam in self._dhat_terms}
+            lams = self._lams[self.fast]
+            now = {i: S[j] + lams[i] * xi[i - 1] for i, j in self._dhat_terms}
             if self._dhat_prev is not None and t > self._dhat_prev[0]:
                 tp, prev = self._dhat_prev
                 self._dhat_rate = {i: (now[i] - prev[i]) / (t - tp) for i in now}
@@ -589,10 +652,12 @@ class ChainCore:
         S0 = self.S
         S = [a + dt * r for a, r in zip(S0, rates)]
         if self._phi:
-            if self._phi_gain[0] != dt:
-                self._phi_gain = (dt, [(1.0 - math.exp(-lam * dt)) / lam for _, lam, _, _ in self._phi])
+            if self._phi_gain[0] != dt or self._phi_gain[1] != self.fast:
+                lams = self._lams[self.fast]
+                self._phi_gain = (dt, self.fast, [(1.0 - math.exp(-lams[i] * dt)) / lams[i]
+                                                  for _, _, i in self._phi])
             o, y0 = res.o, self._off["y"]
-            for (j, lam, jy, i), c in zip(self._phi, self._phi_gain[1]):
+            for (j, jy, i), c in zip(self._phi, self._phi_gain[2]):
                 # phi' = -lam q with q affine in phi, slope 1: exact for held inputs
                 S[j] = S0[j] + c * rates[j]
                 S[jy] = o[y0 + i // 2 - 1]      # recurrent input: previous sample's output

@@ -88,8 +88,10 @@ PAPER_GAINS: dict[str, float] = {
     # jump detection (lever est_jump; issue 9): while the running mean (over est_jump_window,
     # s) of the vehicle's normalised position innovation, less its baseline, exceeds
     # est_jump_level standard deviations, est_q2 is multiplied by est_jump_q (the weight then
-    # decays with est_jump_hold, s)
+    # decays with est_jump_hold, s), and the chain's vehicle observer runs at lambda2 times
+    # est_jump_lambda
     "est_jump_q": 100.0, "est_jump_level": 5.0, "est_jump_window": 0.02, "est_jump_hold": 0.2,
+    "est_jump_lambda": 6.0,
 }
 PAPER_LEVERS: dict[str, bool] = {"true_chain": False, "exact_derivatives": False,
                                  "sampled_do_rate": False, "clamp_integral": False, "aw_start": False,
@@ -282,6 +284,10 @@ GAIN_DOC.update({
     "est_jump_window": "with est_jump: time constant of that running mean, s",
     "est_jump_hold": "with est_jump: the fast gains' weight decays with this time constant "
                      "after the last detection, s",
+    "est_jump_lambda": "with est_jump: factor (>= 1) of the vehicle observer's bandwidth "
+                       "lambda2 while the estimator's fast gains are on at full strength (a "
+                       "step of d2 detected, the measured position noise within sqrt(2) of "
+                       "the design level): the observer's lag after the filter's (1 = off)",
 })
 for _i in range(1, 7):
     GAIN_DOC[f"est_delay{_i}"] = (f"state estimator: latency of the measured x{_i}, s (sampling to "
@@ -293,6 +299,9 @@ for _i in range(1, 7):
 #: act_bw: the inner loops' bandwidth (tau + lambda, or k6) at most this fraction of the
 #: actuator's 2 pi act_bw (the cascade rule: an inner loop well inside the actuator's bandwidth)
 ACT_SEPARATION = 0.1
+#: est_jump_lambda acts while the estimator's fast-gain weight on the vehicle's axis exceeds
+#: this (it is 1 at a detection and decays with est_jump_hold: for 0.6 s after the last one)
+JUMP_LAMBDA_WEIGHT = 0.05
 
 
 def actuator_scaled(vals: dict, kind: str) -> dict:
@@ -350,8 +359,9 @@ def validate_values(vals: dict) -> None:
     for name in BOOL_NAMES:
         if not isinstance(vals[name], bool):
             raise ValueError(f"parameter {name} = {vals[name]!r} is not a boolean")
-    if vals["est_jump_q"] < 1.0:
-        raise ValueError(f"parameter est_jump_q = {vals['est_jump_q']} must be >= 1")
+    for name in ("est_jump_q", "est_jump_lambda"):
+        if not (vals[name] >= 1.0 and math.isfinite(vals[name])):
+            raise ValueError(f"parameter {name} = {vals[name]} must be finite and >= 1")
     if vals["est_do_rate"] and vals["sampled_do_rate"]:
         raise ValueError("parameter est_do_rate = true needs sampled_do_rate = false "
                          "(two sources of the observers' rate)")
@@ -479,8 +489,13 @@ class Controller:
                            uncertainty_input=bool(vals["est_do_rate"] and vals["state_estimator"]))
         spec = _true_spec(self.p) if self.true_chain else _paper_spec(self.p)
         rbfs = _rbfs(vals, self.true_chain) if opt.estimator == "IE" else None
-        self.core = ChainCore(spec, _core_gains(actuator_scaled(vals, kind), self.true_chain),
-                              opt, rbfs)
+        gains = _core_gains(actuator_scaled(vals, kind), self.true_chain)
+        # D10: the vehicle observer's bandwidth raised while a jump of d2 shows (est_jump_lambda)
+        self._jump_lambda = (vals["state_estimator"] and vals["est_jump"]
+                             and vals["est_jump_lambda"] > 1.0 and opt.estimator == "IE"
+                             and opt.use_observer)
+        fast = {"lambda2": gains["lambda2"] * vals["est_jump_lambda"]} if self._jump_lambda else None
+        self.core = ChainCore(spec, gains, opt, rbfs, fast_gains=fast)
         self.est = None
         if vals["state_estimator"]:
             self.est = StateEstimator(self.p, vals["est_sigma_pos"], vals["est_sigma_rate"],
@@ -564,6 +579,10 @@ class Controller:
             ref = self._shaped(t, x, ref, T)
         if self.true_chain:
             self.mon["d4_hat"] = self.mon["phi4"] + self.vals["lambda4"] * x[3]
+        if self._jump_lambda:      # D10: the fast observer while the filter's fast gains act
+            est = self.est
+            self.core.set_fast(est.jump[0] > JUMP_LAMBDA_WEIGHT
+                               and est.jump_boost() >= 0.5 * est.jump_q, x)
         if self.est is not None and self.vals["estimator_do"]:
             self._inject_dhat(x, dh)
         if self.true_chain:   # the monitor's estimate enters the flow of the derivatives
@@ -619,7 +638,7 @@ class Controller:
         estimator's total uncertainty once). Idempotent in the inputs: output() stays pure.
         (A ChainCore input for external d_hat would replace this; see the README.)"""
         core = self.core
-        S, idx, G = core.S, core.idx, core.G
+        S, idx = core.S, core.idx
         if core.opt.estimator != "IE":
             if self.true_chain:
                 self.mon["d4_hat"] = dh[1]
@@ -631,7 +650,7 @@ class Controller:
             inp = core.spec.rbf_input(i, x) if core.spec.rbf_input else x
             jW = idx[f"W{i}"]
             yW = RRBFNN.output(S[jW:jW + net.m], net.activations(inp, S[idx[f"y{i}"]]))
-            S[idx[f"phi{i}"]] = d - yW - G[f"lambda{i}"] * xi[i - 1]
+            S[idx[f"phi{i}"]] = d - yW - core.lam(i) * xi[i - 1]
         if self.true_chain:
             self.mon["d4_hat"] = dh[1]
             self.mon["phi4"] = dh[1] - self.vals["lambda4"] * x[3]
