@@ -309,6 +309,10 @@ RESOLUTION_RTOL = 1.0e-6   # (a relative tolerance, no difference step)
 #: a second difference within this many double-precision epsilons of the value counts as 0
 #: (1.156 - 1.155 is 0.0010000000000000009 in floats)
 ZERO_ULPS = 64 * 2.0 ** -52
+#: a channel whose second differences were this many times no multiple of the smallest one
+#: is continuous: its search ends (a quantized channel fails only while its smallest second
+#: difference is not yet the quantum, a few times; white noise every other sample)
+RESOLUTION_GIVE_UP = 100
 #: the axes with jump detection: the vehicle's (d2 enters the tracked x1 through two
 #: integrators). The winch axis carries the drive's unmodelled dynamics (behind the hydraulic
 #: winch its innovations fired the detector 99.6 % of the time) and, with the wheel, only adds
@@ -452,6 +456,8 @@ class StateEstimator:
         self._res_min = [math.inf] * 6
         self._res_n = [0] * 6
         self._res_zero = [0] * 6
+        self._res_fail = [0] * 6   # second differences that were no multiple of the smallest
+        self._res_active = list(range(6))   # the channels still searched
         # the factor between the filter's coordinates and the measurement (x = scale * y per
         # channel; the controller's est_radius scales the angles): the monitor works on the
         # measurement itself, so that a moving scale is not read as noise
@@ -597,15 +603,19 @@ class StateEstimator:
         encoder at 0.3 m/s: changes of 0 and 1 mm; held between samples the same). The
         resolution is q once the smallest non-zero |s| has recurred and s = 0 has occurred
         RESOLUTION_COUNT times each, every |s| since a multiple of it; an |s| that is not one
-        starts the search again. A continuous signal's second differences are no multiples of
-        one value (noise), or never 0 (a smooth motion's a dt^2): no resolution (inf). (The
-        smallest change itself is no quantum: a precise signal moving steadily changes by its
-        speed times dt at every sample.)"""
+        starts the search again, and after RESOLUTION_GIVE_UP of those the channel is taken
+        as continuous and no longer searched. A continuous signal's second differences are no
+        multiples of one value (noise), or never 0 (a smooth motion's a dt^2): no resolution
+        (inf). (The smallest change itself is no quantum: a precise signal moving steadily
+        changes by its speed times dt at every sample.)"""
         dys, mins, ns, zs, res = (self._res_dy, self._res_min, self._res_n, self._res_zero,
                                   self.resolution)
         tol = RESOLUTION_RTOL
         N = RESOLUTION_COUNT
-        for c in range(6):
+        active = self._res_active
+        if not active:
+            return
+        for c in active:
             dy = y[c] - last[c]
             dp = dys[c]
             dys[c] = dy
@@ -623,6 +633,9 @@ class StateEstimator:
                 r = float(round(k))
                 if abs(k - r) > tol * r:  # no multiple: not quantized (at m)
                     mins[c], ns[c], zs[c], res[c] = math.inf, 0, 0, math.inf
+                    self._res_fail[c] += 1
+                    if self._res_fail[c] >= RESOLUTION_GIVE_UP:
+                        self._res_active = [a for a in active if a != c]
                     continue
                 if r == 1.0:
                     ns[c] += 1
