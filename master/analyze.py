@@ -460,7 +460,7 @@ WHEEL_ESCAPE = 50.0
 
 
 def wheel_zero_dynamics(params, case: int = 2, t_end: float = 20.0, shaping_T: float = 0.5,
-                        rtol: float = 1e-9) -> dict:
+                        rtol: float = 1e-9, deviation: float = 0.0, damping: float = 0.0) -> dict:
     """The guide wheel's zero dynamics: the plant `params` (a PlantParams, the true one) with
     the vehicle on the reference exactly, x1 = x1r(t) (the tuned controllers' shaped reference
     of Case `case` from x(0) = 0, cdv_controller_core's transient shaping), the winch angle
@@ -470,8 +470,13 @@ def wheel_zero_dynamics(params, case: int = 2, t_end: float = 20.0, shaping_T: f
         x3' = x4,  J2 x4' = R (F2 - F3) - c_wheel x4 + J2 (d4 + df4)
 
     Any controller that tracks x1 exactly leaves the wheel to these dynamics (relative degree 4
-    from u to x1; the wheel is the 2-state remainder). Integrated by solve_ivp (DOP853, rtol
-    `rtol`) piece by piece of the case. Returns {"escape_t": the time |x4| passes WHEEL_ESCAPE
+    from u to x1; the wheel is the 2-state remainder). With `deviation` > 0 (m) the vehicle
+    may leave the reference to damp the wheel: x1 = x1r + clip(-damping (x4 - x1r' / R),
+    +-deviation) (damping in m per rad/s; x1r' / R the wheel rate of the reference's motion),
+    quasi-static (the deviation's own velocity and acceleration, at most deviation * omega^2,
+    left out of F1 and the drag): what a controller allowed that tracking error could do for
+    the wheel with the one input. Integrated by solve_ivp (DOP853, rtol `rtol`) piece by piece
+    of the case. Returns {"escape_t": the time |x4| passes WHEEL_ESCAPE
     or None, "max_x4": max |x4|, "omega0": sqrt(3 K21 R^2 / J2) of the linear cable (rad/s)}."""
     import numpy as np
     from scipy.integrate import solve_ivp
@@ -498,6 +503,9 @@ def wheel_zero_dynamics(params, case: int = 2, t_end: float = 20.0, shaping_T: f
     def rhs(t, y, piece_t):
         x1, v1, a1 = ref(t)[:3]
         x3, x4 = y
+        if deviation > 0.0:
+            dl = -damping * (x4 - v1 / R)
+            x1 += deviation if dl > deviation else (-deviation if dl < -deviation else dl)
         x = [x1, v1, x3, x4, 0.0, 0.0]
         d2, d4, _, df2, df4, _ = pm.uncertainties(t, x, case, piece_t, p.disturbance_scale)
         e2 = x1 - R * x3

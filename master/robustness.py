@@ -236,6 +236,13 @@ def aggregate(cols: list[str], rows: list[list[str]]) -> dict:
     return out
 
 
+#: (deviation m, gain m per rad/s) of the wheel damping tried for the plants whose wheel
+#: escapes under perfect tracking (analyze.wheel_zero_dynamics' deviation, damping): the
+#: mismatch row's bound of Case 2 (2 cm) at four gains, then 5 and 20 cm
+WHEEL_DAMPING = ((0.02, 0.073), (0.02, 0.2), (0.02, 1.0), (0.02, 10.0), (0.05, 0.2),
+                 (0.2, 10.0))
+
+
 def wheel_check(cols: list[str], rows: list[list[str]], case: int = 2,
                 t_end: float = 20.0) -> dict:
     """Per controller, the mismatch samples of Case `case` against the guide wheel's zero
@@ -243,12 +250,15 @@ def wheel_check(cols: list[str], rows: list[list[str]], case: int = 2,
     exactly, the wheel free): {ctrl: {"diverged": n, "diverged_escape": of those, how many
     wheels escape under perfect tracking too, "kept": n not diverged, "kept_escape": ...}} and
     "escapes": the number of plants whose wheel escapes at all. The zero dynamics depend on the
-    plant only, so a divergence whose plant escapes there is not the controller's doing."""
+    plant only, so a divergence whose plant escapes there is not the controller's doing.
+    "damped": [(deviation, gain, of the escaping plants how many still escape with the vehicle
+    allowed that far off the reference to damp the wheel at that gain)] (WHEEL_DAMPING)."""
     from ..fmus.plant import cdv_plant_model as pm
     from .analyze import wheel_zero_dynamics
 
     names = [c for c in cols if c.startswith("plant.")]
     esc: dict = {}
+    params: dict = {}
     out: dict = {}
     for r in rows:
         d = dict(zip(cols, r))
@@ -258,16 +268,21 @@ def wheel_check(cols: list[str], rows: list[list[str]], case: int = 2,
         i = int(d["sample"])
         if i not in esc:
             vals = {n.split(".", 1)[1]: float(d[n]) for n in names if _num(d.get(n)) is not None}
-            esc[i] = wheel_zero_dynamics(pm.PlantParams(**vals), case, t_end,
-                                         rtol=1e-7)["escape_t"]
+            params[i] = pm.PlantParams(**vals)
+            esc[i] = wheel_zero_dynamics(params[i], case, t_end, rtol=1e-7)["escape_t"]
         e = _num(d.get("x1_true_max_abs"))
         div = not (d["status"] == "ok" and e is not None and e <= DIVERGED_M)
         o = out.setdefault(ctrl, {"diverged": 0, "diverged_escape": 0, "kept": 0, "kept_escape": 0})
         o["diverged" if div else "kept"] += 1
         if esc[i] is not None:
             o["diverged_escape" if div else "kept_escape"] += 1
-    return {"controllers": out, "escapes": sum(v is not None for v in esc.values()),
-            "plants": len(esc)}
+    escaping = [i for i, v in esc.items() if v is not None]
+    damped = [(dev, g, sum(wheel_zero_dynamics(params[i], case, t_end, rtol=1e-7, deviation=dev,
+                                               damping=g)["escape_t"] is not None
+                           for i in escaping))
+              for dev, g in WHEEL_DAMPING]
+    return {"controllers": out, "escapes": len(escaping), "plants": len(esc),
+            "damped": damped}
 
 
 def cell(agg: dict, row: str, case: int, ctrl: str) -> tuple[float | None, str]:
@@ -443,6 +458,14 @@ def report(out: Path, agg: dict, controllers, plan: Plan, timing: dict, argv,
             lines.append(f"- {c}: of {o['diverged']} diverged runs, {o['diverged_escape']} "
                          f"are plants whose wheel escapes under perfect tracking; of "
                          f"{o['kept']} bounded runs, {o['kept_escape']}")
+        if wheel.get("damped") and wheel["escapes"]:
+            still = "; ".join(f"{100 * dev:g} cm, c = {g:g}: {n}" for dev, g, n in wheel["damped"])
+            lines += ["", f"The same {wheel['escapes']} plants with the vehicle allowed a "
+                      f"deviation D off the reference to damp the wheel "
+                      f"(`analyze.wheel_zero_dynamics(..., deviation=D, damping=c)`: x1 = x1r + "
+                      f"clip(-c (x4 - x1r'/R), +-D), c in m per rad/s, quasi-static), how many "
+                      f"wheels still escape: {still} (the row's bound is "
+                      f"{100 * TARGETS[('mismatch', 2)]:g} cm)."]
     lines += ["", "## Ablation of the paper's blocks under the row-2 noise (I-BTSMC)", "",
               "| variant | Case 1 | Case 2 |", "|---|---|---|"]
     for name in ABLATION:

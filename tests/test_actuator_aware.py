@@ -207,3 +207,16 @@ def test_wheel_zero_dynamics_matches_the_closed_loop_wheel():
     zd = analyze.wheel_zero_dynamics(pm.PlantParams(), 2, t_end=7.0)
     assert zd["escape_t"] is None
     assert abs(np.max(np.abs(res["x"][:, 3])) - zd["max_x4"]) < 0.02
+
+
+def test_wheel_damping_within_the_rows_bound_does_not_save_an_escaping_wheel():
+    """analyze.wheel_zero_dynamics(..., deviation, damping): the vehicle allowed off the
+    reference to damp the wheel, x1 = x1r + clip(-c (x4 - x1r'/R), +-deviation). R = 0.8 m
+    (escapes at 7.11 s under perfect tracking): within the mismatch row's 2 cm the wheel still
+    escapes (7.15 s, for c = 0.2 and 10 m per rad/s); 20 cm of deviation hold it (max |x4|
+    1.27 rad/s at c = 10): the row's bound, not the gain, is what is missing."""
+    p = pm.PlantParams(R=0.8)
+    for c in (0.2, 10.0):
+        assert analyze.wheel_zero_dynamics(p, deviation=0.02, damping=c)["escape_t"] is not None
+    held = analyze.wheel_zero_dynamics(p, deviation=0.2, damping=10.0)
+    assert held["escape_t"] is None and held["max_x4"] < 3.0
