@@ -253,3 +253,49 @@ def test_sensors_in_the_loop(fmu_dir):
             m.f.slave.doStep(t, H)
         return plant.record() + sens.record() + ctrl.record()
     _check_rollback([plant, sens, ctrl], step)
+
+
+def test_controller_state_with_the_fast_observer():
+    """D10's fast observer (the chain switched to lambda2 * est_jump_lambda while a jump
+    shows): a state captured while it is on, and restored into the same controller after it
+    has switched back, or into a fresh controller, gives the same outputs bit for bit (the
+    switch is plain data; the compiled chains are kept)."""
+    import random
+
+    from cdvsim.fmus.cdv_fmi_base import capture, restore
+    from cdvsim.fmus.controller import cdv_controller_core as cc
+    from cdvsim.fmus.plant import cdv_plant_model as pm
+
+    p = pm.PlantParams()
+
+    def loop(c, x, k0, n, rng):
+        out = []
+        for k in range(k0, k0 + n):
+            t = k * H
+            y = [a + 1e-4 * rng.gauss(0.0, 1.0) for a in x]
+            if k == 300:
+                c.est.jump[0] = 1.0          # a detection (the weight the detector sets)
+            u = c.output(t, y)["u"]
+            out.append((u, c.core.fast))
+            c.advance(t, H)
+            x = pm.advance(t, x, u, H, p, 2)
+        return out, x
+
+    c = cc.make_controller("IBTSMC", "tuned", 2)
+    x0 = [0.0] * 6
+    c.reset(0.0, x0)
+    rng = random.Random(5)
+    first, x = loop(c, x0, 0, 400, rng)
+    assert first[-1][1]                          # the fast observer is on
+    data = pickle.loads(pickle.dumps(capture(c), protocol=4))
+    rng_state = rng.getstate()
+    ahead, _ = loop(c, x, 400, 800, rng)
+    assert ahead[0][1] and not ahead[-1][1]      # ... and switched back off
+    rng.setstate(rng_state)
+    restore(c, data)
+    again, _ = loop(c, x, 400, 800, rng)
+    assert again == ahead
+    fresh = cc.make_controller("IBTSMC", "tuned", 2)
+    restore(fresh, data)
+    rng.setstate(rng_state)
+    assert loop(fresh, x, 400, 800, rng)[0] == ahead
