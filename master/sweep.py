@@ -243,13 +243,17 @@ def run_tasks(tasks: Iterable[Task], run_one: Callable[[Task], dict],
         ac = as_completed()
 
         def submit_more() -> None:
-            while len(inflight) < limit:
-                task = next(it, None)
-                if task is None:
-                    return
-                fut = client.submit(_guarded, runner, task, pure=False)
-                inflight[fut.key] = (fut, task)
-                ac.add(fut)
+            # shielded: a signal that cut client.submit short left a half-made Future whose
+            # __del__ printed a traceback ("Exception ignored in: Future.__del__")
+            with guard.shielded():
+                while len(inflight) < limit:
+                    task = next(it, None)
+                    if task is None:
+                        break
+                    fut = client.submit(_guarded, runner, task, pure=False)
+                    inflight[fut.key] = (fut, task)
+                    ac.add(fut)
+            guard.check()
 
         submit_more()
         while inflight:
@@ -290,14 +294,15 @@ def run_tasks(tasks: Iterable[Task], run_one: Callable[[Task], dict],
                 if not scheduler or not _reconnected(client, reconnect_s, guard):
                     state, stop_reason = "lost", f"lost the scheduler {scheduler or ''}".strip()
                     break
-                [runner] = client.scatter([run_one], broadcast=True, hash=False)
-                pending = [task for _, task in inflight.values()]
-                inflight.clear()
-                ac = as_completed()
-                for task in pending:
-                    fut = client.submit(_guarded, runner, task, pure=False)
-                    inflight[fut.key] = (fut, task)
-                    ac.add(fut)
+                with guard.shielded():
+                    [runner] = client.scatter([run_one], broadcast=True, hash=False)
+                    pending = [task for _, task in inflight.values()]
+                    inflight.clear()
+                    ac = as_completed()
+                    for task in pending:
+                        fut = client.submit(_guarded, runner, task, pure=False)
+                        inflight[fut.key] = (fut, task)
+                        ac.add(fut)
                 submit_more()
         if progress and sys.stderr.isatty():
             print(file=sys.stderr)
