@@ -305,7 +305,7 @@ class ChainCore:
         base = self.G
         for f in ((False, True) if self._switching else (False,)):
             # each set's functions traced with its bandwidths (the tape folds the gains)
-            self.G = dict(base, **{f"lambda{i}": v for i, v in self._lams[f].items()})
+            self.G = self._gains_of(base, f)
             self.fast = f
             if self._ext_uncertainty:
                 self._est_fn[f] = self._observer_model()
@@ -332,6 +332,19 @@ class ChainCore:
             outs.append(xi_t[i] + fe_t[i])
             outs.append(yW + Ss[idx[f"phi{i}"]] + self.G[f"lambda{i}"] * xi_t[i - 1])
         return ad.compile_function(tape, xs + Ss, outs, fname="observer_model")
+
+    def _gains_of(self, base: dict, fast: bool) -> dict:
+        """`base` with the observer bandwidths of the set `fast`."""
+        return dict(base, **{f"lambda{i}": v for i, v in self._lams[fast].items()})
+
+    def _phi_gains(self, dt: float) -> list:
+        """[(1 - e^(-lambda_i dt)) / lambda_i] of the observers (the exact update of phi_i for
+        held inputs) in the set in use, cached per (dt, set)."""
+        if self._phi_gain[0] != dt or self._phi_gain[1] != self.fast:
+            lams = self._lams[self.fast]
+            self._phi_gain = (dt, self.fast, [(1.0 - math.exp(-lams[i] * dt)) / lams[i]
+                                              for _, _, i in self._phi])
+        return self._phi_gain[2]
 
     def lam(self, i: int) -> float:
         """The bandwidth lambda_i (1/s) of step i's observer in the set in use."""
@@ -542,7 +555,7 @@ class ChainCore:
         of the compiled function. ref = (x1d, x1d', ..., x1d^(n))."""
         B = _FiniteDifference(h)
         base = self.G
-        self.G = dict(base, **{f"lambda{i}": v for i, v in self._lams[self.fast].items()})
+        self.G = self._gains_of(base, self.fast)
         try:
             return self._chain(B, t, list(x), list(ref), list(S), tau_prev,
                                dict(self.aux if aux is None else aux), dict(dhat_rate or {}),
@@ -613,18 +626,14 @@ class ChainCore:
                 # lambda = rho h) and xi_i moving at q_i + Delta_i: lambda_i [(q_i + Delta_i)
                 # - rho_i (q_i + est_i)] (rho_i = 1 before the first step)
                 o = self._est_fn[self.fast]([*x, *self.S])
-                dt, fast, cs = self._phi_gain
+                dt = self._phi_gain[0]     # the step of the last advance
+                cs = None if dt is None else self._phi_gains(dt)
                 lams = self._lams[self.fast]
                 rate = {}
                 for k, i in enumerate(self._even_inner):
                     lam = lams[i]
                     q, e = o[2 * k], o[2 * k + 1]
-                    if dt is None:
-                        rho = 1.0
-                    elif fast == self.fast:
-                        rho = cs[self._phi_pos[i]] / dt
-                    else:   # the first sample after set_fast
-                        rho = (1.0 - math.exp(-lam * dt)) / (lam * dt)
+                    rho = 1.0 if cs is None else cs[self._phi_pos[i]] / dt
                     r = lam * ((q + uncertainty[i]) - rho * (q + e))
                     rate[i] = r if rate_weight is None else rate_weight[i] * r
                 self._dhat_rate = rate
@@ -652,12 +661,8 @@ class ChainCore:
         S0 = self.S
         S = [a + dt * r for a, r in zip(S0, rates)]
         if self._phi:
-            if self._phi_gain[0] != dt or self._phi_gain[1] != self.fast:
-                lams = self._lams[self.fast]
-                self._phi_gain = (dt, self.fast, [(1.0 - math.exp(-lams[i] * dt)) / lams[i]
-                                                  for _, _, i in self._phi])
             o, y0 = res.o, self._off["y"]
-            for (j, jy, i), c in zip(self._phi, self._phi_gain[2]):
+            for (j, jy, i), c in zip(self._phi, self._phi_gains(dt)):
                 # phi' = -lam q with q affine in phi, slope 1: exact for held inputs
                 S[j] = S0[j] + c * rates[j]
                 S[jy] = o[y0 + i // 2 - 1]      # recurrent input: previous sample's output
