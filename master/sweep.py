@@ -242,17 +242,22 @@ def run_tasks(tasks: Iterable[Task], run_one: Callable[[Task], dict],
         [runner] = client.scatter([run_one], broadcast=True, hash=False)
         ac = as_completed()
 
-        def submit_more() -> None:
-            # shielded: a signal that cut client.submit short left a half-made Future whose
-            # __del__ printed a traceback ("Exception ignored in: Future.__del__")
+        def submit_more(again=()) -> None:
+            """Submit the tasks `again` (every one), then new ones up to the limit. Shielded: a
+            signal that cut client.submit short left a half-made Future whose __del__ printed
+            a traceback ("Exception ignored in: Future.__del__")."""
+            def submit(task) -> None:
+                fut = client.submit(_guarded, runner, task, pure=False)
+                inflight[fut.key] = (fut, task)
+                ac.add(fut)
             with guard.shielded():
+                for task in again:
+                    submit(task)
                 while len(inflight) < limit:
                     task = next(it, None)
                     if task is None:
                         break
-                    fut = client.submit(_guarded, runner, task, pure=False)
-                    inflight[fut.key] = (fut, task)
-                    ac.add(fut)
+                    submit(task)
             guard.check()
 
         submit_more()
@@ -299,11 +304,7 @@ def run_tasks(tasks: Iterable[Task], run_one: Callable[[Task], dict],
                     pending = [task for _, task in inflight.values()]
                     inflight.clear()
                     ac = as_completed()
-                    for task in pending:
-                        fut = client.submit(_guarded, runner, task, pure=False)
-                        inflight[fut.key] = (fut, task)
-                        ac.add(fut)
-                submit_more()
+                submit_more(pending)
         if progress and sys.stderr.isatty():
             print(file=sys.stderr)
     except Interrupted as stop:
