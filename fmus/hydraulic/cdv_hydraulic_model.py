@@ -203,43 +203,62 @@ def saturate(u: float, limit: float) -> float:
     return limit if u >= limit else (-limit if u <= -limit else u)
 
 
-def dead_zone(x_v: float, width: float) -> float:
-    """Effective opening of an overlapped spool: 0 inside |x_v| <= width, then linear,
-    reaching 1 at full stroke."""
-    a = abs(x_v) - width
-    if a <= 0.0:
-        return 0.0
-    return math.copysign(a / (1.0 - width), x_v)
+_RHS: dict = {}
 
 
-def load_flow(x_e: float, p_L: float, p: HydraulicParams) -> float:
-    """Q_L = K_v x_e sqrt(p_s - sign(x_e) p_L) (matched, symmetric 4-way valve, tank at 0;
-    Merritt 1967), m3/s; the square root's argument is kept >= 0."""
-    if x_e == 0.0:
-        return 0.0
-    dp = p.p_s - p_L if x_e > 0.0 else p.p_s + p_L
-    return p.K_v * x_e * math.sqrt(dp if dp > 0.0 else 0.0)
+def rhs_function(p: HydraulicParams):
+    """The equations of the module docstring for the parameters p, written once, here:
+    f(x_v, p_L, z, omega, accel, tau_ref) -> (x_v', p_L', z') with tau_ref = sat(u, tau_max)
+    already applied (u held over a step: the integrator saturates it once). The derived
+    parameters (p_max, K_v, C_h) are the properties' values, taken once per parameter set
+    (cached by identity, the object held): this is the integrator's inner loop, four calls
+    per RK4 step, ten steps per 1 ms communication step."""
+    entry = _RHS.get(id(p))
+    if entry is not None and entry[0] is p:
+        return entry[1]
+    sqrt, copysign = math.sqrt, math.copysign
+    D_m, p_s, p_max, K_v, C_h, C_tm = p.D_m, p.p_s, p.p_max, p.K_v, p.C_h, p.C_tm
+    tau_max, K_P, T_I, T_v, k_ff, x_dz = p.tau_max, p.K_P, p.T_I, p.T_v, p.k_ff, p.x_dz
+    Dn = D_m * p.n              # motor displacement times gear ratio: D_m omega_m = Dn omega
+    p_floor = p_s - p_max       # the feedforward's smallest valve pressure drop
+    stroke = 1.0 - x_dz         # the open part of the spool's stroke
+    neg_p_max = -p_max
 
+    def f(x_v, p_L, z, omega, accel, tau_ref):
+        e = (tau_ref - D_m * p_L) / tau_max          # normalised torque error
+        # flow feedforward: the opening that passes D_m n (omega + T_v accel) at p_L (valve
+        # model inverted, dead-zone included), times k_ff
+        w = omega + T_v * accel
+        if k_ff == 0.0 or w == 0.0:
+            x_ff = 0.0
+        else:
+            q = Dn * w
+            dp = max(p_s - p_L if q > 0.0 else p_s + p_L, p_floor)
+            x_e = q / (K_v * sqrt(dp))
+            x_ff = k_ff * copysign(abs(x_e) * stroke + x_dz, x_e)
+        x_c = K_P * (e + z) + x_ff                     # PI torque loop, unsaturated command
+        # conditional integration: z frozen while the command is saturated and e pushes on
+        dz = 0.0 if (abs(x_c) >= 1.0 and e * x_c > 0.0) else e / T_I
+        dxv = ((1.0 if x_c >= 1.0 else (-1.0 if x_c <= -1.0 else x_c)) - x_v) / T_v
+        # spool dead-zone, then the load flow Q_L = K_v x_e sqrt(p_s - sign(x_e) p_L) (the
+        # square root's argument kept >= 0; Merritt 1967)
+        a = abs(x_v) - x_dz
+        if a <= 0.0:
+            q = 0.0
+        else:
+            x_e = copysign(a / stroke, x_v)
+            dp = p_s - p_L if x_e > 0.0 else p_s + p_L
+            q = K_v * x_e * sqrt(dp if dp > 0.0 else 0.0)
+        dpl = (q - Dn * omega - C_tm * p_L) / C_h
+        # ideal relief: at the limit the pressure derivative pointing outwards is 0
+        if (p_L >= p_max and dpl > 0.0) or (p_L <= neg_p_max and dpl < 0.0):
+            dpl = 0.0
+        return dxv, dpl, dz
 
-def flow_feedforward(x: State, omega: float, accel: float, p: HydraulicParams) -> float:
-    """Spool fraction that supplies the motor flow D_m n (omega + T_v accel) at the present
-    load pressure (valve model inverted, dead-zone included), times k_ff; the T_v accel term
-    makes up for the spool's lag."""
-    w = omega + p.T_v * accel
-    if p.k_ff == 0.0 or w == 0.0:
-        return 0.0
-    q = p.D_m * p.n * w
-    dp = max(p.p_s - x[PL] if q > 0.0 else p.p_s + x[PL], p.p_s - p.p_max)
-    x_e = q / (p.K_v * math.sqrt(dp))
-    return p.k_ff * math.copysign(abs(x_e) * (1.0 - p.x_dz) + p.x_dz, x_e)
-
-
-def spool_command(x: State, tau_ref: float, omega: float, accel: float,
-                  p: HydraulicParams) -> tuple[float, float]:
-    """(normalised torque error e, unsaturated spool command x_c) of the PI torque loop with
-    the motor-flow feedforward."""
-    e = (tau_ref - p.D_m * x[PL]) / p.tau_max
-    return e, p.K_P * (e + x[Z]) + flow_feedforward(x, omega, accel, p)
+    if len(_RHS) > 64:
+        _RHS.clear()
+    _RHS[id(p)] = (p, f)
+    return f
 
 
 def rhs(t: float, x: State, u: float, omega: float, p: HydraulicParams,
@@ -247,49 +266,77 @@ def rhs(t: float, x: State, u: float, omega: float, p: HydraulicParams,
     """x' = [x_v', p_L', z'] for the (already delayed) torque command u (N.m), the drum
     speed omega (rad/s) and its acceleration accel (rad/s2, used by the feedforward only).
     At the relief limit the pressure derivative pointing outwards is 0 (ideal relief)."""
+    return list(rhs_function(p)(x[XV], x[PL], x[Z], omega, accel, saturate(u, p.tau_max)))
+
+
+def rk4_steps(x: State, u: float, omega: float, h: float, m: int, p: HydraulicParams,
+              tau_rest: float | None = None) -> list[float]:
+    """m classical RK4 steps of length h of `rhs` with u and omega held, or, when tau_rest is
+    given, of `rhs` with the load observer: x then carries the drum speed w as a 4th entry,
+    integrated with the motor's own torque, J_load w' = n D_m p_L + tau_rest (tau_rest, N.m
+    on the drum: cables, disturbances, held), w' also the feedforward's acceleration. A last
+    extra entry of x, if present, integrates the delivered torque D_m p_L (the impulse).
+    After each step the pressure is clipped to the relief limit."""
+    f = rhs_function(p)
     tau_ref = saturate(u, p.tau_max)
-    e, x_c = spool_command(x, tau_ref, omega, accel, p)
-    dz = 0.0 if (abs(x_c) >= 1.0 and e * x_c > 0.0) else e / p.T_I
-    dxv = (saturate(x_c, 1.0) - x[XV]) / p.T_v
-    q = load_flow(dead_zone(x[XV], p.x_dz), x[PL], p)
-    dpl = (q - p.D_m * p.n * omega - p.C_tm * x[PL]) / p.C_h
-    if (x[PL] >= p.p_max and dpl > 0.0) or (x[PL] <= -p.p_max and dpl < 0.0):
-        dpl = 0.0
-    return [dxv, dpl, dz]
-
-
-def rhs_observed(t: float, xw: State, u: float, tau_rest: float,
-                 p: HydraulicParams) -> list[float]:
-    """Derivative of [x_v, p_L, z, w] with the load observer: the drum speed w is integrated
-    with the motor's own torque, J_load w' = n D_m p_L + tau_rest, where tau_rest (N.m on the
-    drum: cables, disturbances) is held over the step."""
-    accel = (p.n * p.D_m * xw[PL] + tau_rest) / p.J_load
-    return rhs(t, xw[:3], u, xw[3], p, accel) + [accel]
+    D_m, p_max = p.D_m, p.p_max
+    observed = tau_rest is not None
+    base = 4 if observed else 3
+    quad = len(x) > base
+    xv, pl, z = x[XV], x[PL], x[Z]
+    w = x[3] if observed else omega
+    imp = x[base] if quad else 0.0
+    hh, h6 = 0.5 * h, h / 6.0
+    if observed:
+        nD, J = p.n * p.D_m, p.J_load
+    for _ in range(m):
+        # the stages: k = (x_v', p_L', z'), a = w' (observed), i = the impulse's rate
+        if observed:
+            a1 = (nD * pl + tau_rest) / J
+            k1 = f(xv, pl, z, w, a1, tau_ref)
+            i1 = D_m * saturate(pl, p_max)
+            v, q, y, ww = xv + hh * k1[0], pl + hh * k1[1], z + hh * k1[2], w + hh * a1
+            a2 = (nD * q + tau_rest) / J
+            k2 = f(v, q, y, ww, a2, tau_ref)
+            i2 = D_m * saturate(q, p_max)
+            v, q, y, ww = xv + hh * k2[0], pl + hh * k2[1], z + hh * k2[2], w + hh * a2
+            a3 = (nD * q + tau_rest) / J
+            k3 = f(v, q, y, ww, a3, tau_ref)
+            i3 = D_m * saturate(q, p_max)
+            v, q, y, ww = xv + h * k3[0], pl + h * k3[1], z + h * k3[2], w + h * a3
+            a4 = (nD * q + tau_rest) / J
+            k4 = f(v, q, y, ww, a4, tau_ref)
+            i4 = D_m * saturate(q, p_max)
+            w = w + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+        else:
+            k1 = f(xv, pl, z, omega, 0.0, tau_ref)
+            i1 = D_m * saturate(pl, p_max)
+            q = pl + hh * k1[1]
+            k2 = f(xv + hh * k1[0], q, z + hh * k1[2], omega, 0.0, tau_ref)
+            i2 = D_m * saturate(q, p_max)
+            q = pl + hh * k2[1]
+            k3 = f(xv + hh * k2[0], q, z + hh * k2[2], omega, 0.0, tau_ref)
+            i3 = D_m * saturate(q, p_max)
+            q = pl + h * k3[1]
+            k4 = f(xv + h * k3[0], q, z + h * k3[2], omega, 0.0, tau_ref)
+            i4 = D_m * saturate(q, p_max)
+        xv = xv + h6 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
+        pl = saturate(pl + h6 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]), p_max)
+        z = z + h6 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
+        if quad:
+            imp = imp + h6 * (i1 + 2.0 * i2 + 2.0 * i3 + i4)
+    out = [xv, pl, z]
+    if observed:
+        out.append(w)
+    if quad:
+        out.append(imp)
+    return out
 
 
 def rk4_step(t: float, x: State, u: float, omega: float, h: float,
              p: HydraulicParams, tau_rest: float | None = None) -> list[float]:
-    """One classical RK4 step of `rhs` (omega held), or of `rhs_observed` when tau_rest is
-    given (x then carries the drum speed as a 4th entry). A last extra entry of x, if
-    present, integrates the delivered torque D_m p_L (the step's impulse). Afterwards the
-    pressure is clipped to the relief limit."""
-    base = 3 if tau_rest is None else 4
-    quad = len(x) > base
-    if tau_rest is None:
-        g = lambda tt, xx: rhs(tt, xx[:3], u, omega, p)
-    else:
-        g = lambda tt, xx: rhs_observed(tt, xx[:4], u, tau_rest, p)
-    if quad:
-        f = lambda tt, xx: g(tt, xx) + [p.D_m * saturate(xx[PL], p.p_max)]
-    else:
-        f = g
-    k1 = f(t, x)
-    k2 = f(t + 0.5 * h, [a + 0.5 * h * b for a, b in zip(x, k1)])
-    k3 = f(t + 0.5 * h, [a + 0.5 * h * b for a, b in zip(x, k2)])
-    k4 = f(t + h, [a + h * b for a, b in zip(x, k3)])
-    y = [a + h / 6.0 * (b + 2.0 * c + 2.0 * d + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4)]
-    y[PL] = saturate(y[PL], p.p_max)
-    return y
+    """One classical RK4 step (`rk4_steps` with m = 1; the model is autonomous: t unused)."""
+    return rk4_steps(x, u, omega, h, 1, p, tau_rest)
 
 
 class DelayLine:
@@ -387,8 +434,7 @@ def step_with_mean(t: float, x: State, u: float, omega: float, dt: float, p: Hyd
     xs.append(0.0)  # impulse of the delivered torque
     for a, b, value in pieces:
         m, h = p.step_length(dt if len(pieces) == 1 else b - a)
-        for j in range(m):
-            xs = rk4_step(a + j * h, xs, value, omega, h, p, tau_rest)
+        xs = rk4_steps(xs, value, omega, h, m, p, tau_rest)
         if not all(math.isfinite(v) for v in xs):
             raise FloatingPointError(f"hydraulic state turned non-finite at t = {b:.9g} s")
     tau_mean = xs[-1] / dt
