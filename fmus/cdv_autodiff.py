@@ -32,7 +32,7 @@ import math
 from typing import Callable, Iterable, Sequence
 
 # operations: name -> arity. "powc" has one node argument and a constant exponent.
-_UNARY = ("neg", "exp", "sin", "cos", "abs", "sign", "sat", "ind", "powc")
+_UNARY = ("neg", "exp", "sin", "cos", "abs", "sign", "sat", "ind", "pos", "step", "powc")
 _BINARY = ("add", "sub", "mul", "div")
 
 
@@ -50,11 +50,22 @@ def _ind(a: float) -> float:
     return 1.0 if -1.0 < a < 1.0 else 0.0
 
 
+def _pos(a: float) -> float:
+    """max(0, a), the same value as max(0.0, a) for every float (-0.0 and nan give 0.0): a
+    slack cable's tension."""
+    return a if a > 0.0 else 0.0
+
+
+def _step(a: float) -> float:
+    """d max(0, a)/da: 1 for a > 0, else 0."""
+    return 1.0 if a > 0.0 else 0.0
+
+
 _FOLD: dict[str, Callable] = {
     "add": lambda a, b: a + b, "sub": lambda a, b: a - b, "mul": lambda a, b: a * b,
     "div": lambda a, b: a / b, "neg": lambda a: -a, "exp": math.exp, "sin": math.sin,
     "cos": math.cos, "abs": abs,
-    "sign": _sign, "sat": _sat, "ind": _ind,
+    "sign": _sign, "sat": _sat, "ind": _ind, "pos": _pos, "step": _step,
 }
 
 
@@ -229,6 +240,11 @@ def sat(v):
     return v._op("sat", v.k) if isinstance(v, Node) else _sat(v)
 
 
+def pos(v):
+    """max(0, v) (a slack cable cannot push), traced on a Node."""
+    return v._op("pos", v.k) if isinstance(v, Node) else _pos(v)
+
+
 # --- forward mode ------------------------------------------------------------------------
 
 def _reachable(tape: Tape, roots: Iterable[int]) -> list[int]:
@@ -284,7 +300,7 @@ def jvp(tape: Tape, root: int, tangents: dict[int, int]) -> int:
             else:  # d(a/b) = (da - (a/b) db) / b
                 t = tape.op("div", tape.op("sub", ta, tape.op("mul", k, tb)), b)
         else:
-            if ta is None or kind in ("sign", "ind"):
+            if ta is None or kind in ("sign", "ind", "step"):
                 continue
             if kind == "neg":
                 t = tape.op("neg", ta)
@@ -298,6 +314,8 @@ def jvp(tape: Tape, root: int, tangents: dict[int, int]) -> int:
                 t = tape.op("mul", tape.op("sign", a), ta)
             elif kind == "sat":
                 t = tape.op("mul", tape.op("ind", a), ta)
+            elif kind == "pos":
+                t = tape.op("mul", tape.op("step", a), ta)
             else:  # powc: d a^c = c a^(c-1) da
                 c = op[1][1]
                 t = tape.op("mul", tape.op("mul", tape.const(c), tape.op("powc", a, c - 1.0)), ta)
@@ -309,7 +327,7 @@ def jvp(tape: Tape, root: int, tangents: dict[int, int]) -> int:
 
 #: operations whose code names an argument more than once (a conditional expression): their
 #: arguments are always variables, never inlined expressions
-_MULTI_USE = ("sign", "sat", "ind")
+_MULTI_USE = ("sign", "sat", "ind", "pos")
 #: deepest nesting of inlined expressions (CPython's parser refuses about 200 levels)
 _MAX_DEPTH = 40
 
@@ -337,6 +355,10 @@ def _expr(tape: Tape, k: int, name: Callable[[int], str]) -> str:
         return f"(1.0 if {a} > 1.0 else (-1.0 if {a} < -1.0 else {a}))"
     if kind == "ind":
         return f"(1.0 if -1.0 < {a} < 1.0 else 0.0)"
+    if kind == "pos":
+        return f"({a} if {a} > 0.0 else 0.0)"
+    if kind == "step":
+        return f"(1.0 if {a} > 0.0 else 0.0)"
     if kind == "powc":
         return f"{a} ** {op[1][1]!r}"
     raise ValueError(f"unknown operation {kind}")

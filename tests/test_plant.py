@@ -370,3 +370,29 @@ def test_equal_parameter_sets_share_the_compiled_step():
     f = pm.step_function(pm.PlantParams(), 1)
     assert f is not None and pm.step_function(pm.PlantParams(), 1) is f
     assert pm.step_function(pm.PlantParams(M=120.0), 1) is not f
+
+
+def test_slack_step_is_compiled_and_equals_the_float_formulas():
+    """Slack cables are traced (cdv_autodiff's pos = max(0, .)): the compiled RK4 step equals
+    rk4_stages on floats bit for bit, through states where each cable is slack and taut."""
+    from cdvsim.fmus import cdv_autodiff as ad
+    for v in (-2.5, -0.0, 0.0, 1e-300, 3.0, math.nan):
+        assert math.copysign(1.0, ad.pos(v)) == math.copysign(1.0, max(0.0, v))
+        assert ad.pos(v) == max(0.0, v) or (math.isnan(v) and ad.pos(v) == 0.0)
+    p = pm.PlantParams(slack=True, T0=20.0, c_wheel=5.0)
+    slack_seen = set()
+    for case in (pm.CASE_NONE, 1, 2):
+        fn = pm.step_function(p, case, 1 if case == 2 else 0)
+        assert fn is not None
+        f = pm._plant_f(p, case, 1 if case == 2 else 0, 30.0, math.sin, math.cos)
+        x, seen = [0.5, 0.0, 0.0, 0.3, 0.1, 0.0], set()
+        for k in range(150):   # (Case 2's state-dependent terms diverge after about 1.6 s)
+            t = 5.0 + 0.01 * k
+            ref = pm.rk4_stages(f, x, 0.01, t, t + 0.005, t + 0.01)
+            assert math.isfinite(sum(ref))
+            assert list(fn((*x, 30.0, t, t + 0.005, t + 0.01, 0.01))) == ref
+            seen |= {i for i, F in enumerate(pm.tensions(x, p)) if F == 0.0}
+            x = ref
+        assert seen   # some cable went slack in each case
+        slack_seen |= seen
+    assert slack_seen == {0, 1, 2}

@@ -129,8 +129,8 @@ def tensions(x: State, p: PlantParams) -> tuple[float, float, float]:
     F = (p.K11 * e1 + p.K12 * e1 * e1 * e1 + p.T0,
          p.K21 * e2 + p.K22 * e2 * e2 * e2 + p.T0,
          p.K31 * e3 + p.K32 * e3 * e3 * e3 + p.T0)
-    if p.slack:
-        return (max(0.0, F[0]), max(0.0, F[1]), max(0.0, F[2]))
+    if p.slack:   # (ad.pos: max(0, F) on floats and on traced values)
+        return (ad.pos(F[0]), ad.pos(F[1]), ad.pos(F[2]))
     return F
 
 
@@ -275,7 +275,7 @@ def _rk4(t, x, tau_s, h, p, case, t_next=None):
     if fn is not None:
         x0, x1, x2, x3, x4, x5 = x
         return list(fn((x0, x1, x2, x3, x4, x5, tau_s, t, tm, t_next, h)))
-    # not traceable (slack cables: a branch on the state): the same formulas on floats
+    # not traceable (a branch on the state): the same formulas on floats
     return rk4_stages(_plant_f(p, case, piece, tau_s, math.sin, math.cos), x, h, t, tm, t_next)
 
 
@@ -310,7 +310,7 @@ _STEPS: dict = {}
 def step_function(p: PlantParams, case: int, piece: int = 0):
     """The plant's RK4 step (`rk4_stages` of `rhs` in Case 2's piece `piece`) for parameters p,
     compiled (`compile_rk4`, traced once per parameter set, case and piece): fn((x1..x6,
-    tau_s, t0, tm, t1, h)) -> x after the step; None where it cannot be traced (slack cables)."""
+    tau_s, t0, tm, t1, h)) -> x after the step; None where it cannot be traced (a branch on the state)."""
     key = (id(p), case, piece)
     entry = _STEPS.get(key)
     if entry is not None and entry[0] is p:
@@ -365,7 +365,7 @@ def accelerations_function(p: PlantParams):
         leaves = [tape.leaf(f"x{i}") for i in range(1, 7)] + [tape.leaf("tau_s")]
         acc = nominal_accelerations(leaves[:6], leaves[6], p)
         fn = ad.compile_function(tape, leaves, list(acc), fname="accelerations")
-    except TypeError:   # a branch on the state (slack cables): evaluate the function itself
+    except TypeError:   # a branch on the state: evaluate the function itself
         def fn(v, p=p):
             return nominal_accelerations(v[:6], v[6], p)
     if len(_ACCELERATIONS) > 64:
