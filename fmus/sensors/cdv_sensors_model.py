@@ -139,6 +139,23 @@ def ticks(name: str, value: float, h: float) -> int:
     return n
 
 
+_TICKS: dict = {}
+
+
+def channel_ticks(p: SensorParams) -> tuple:
+    """((sample period, delay) in ticks of h_comm, per channel) of a validated p: computed
+    once per parameter set (cached by identity, the object held; every step needs them)."""
+    entry = _TICKS.get(id(p))
+    if entry is not None and entry[0] is p:
+        return entry[1]
+    out = tuple((ticks("", c.sample_period, p.h_comm), ticks("", c.delay, p.h_comm))
+                for c in p.channels)
+    if len(_TICKS) > 64:
+        _TICKS.clear()
+    _TICKS[id(p)] = (p, out)
+    return out
+
+
 def generators(seed: int) -> list[random.Random]:
     """One independent generator per channel, seeded from (seed, channel)."""
     return [random.Random(f"cdv-sensors:{int(seed)}:{i}") for i in range(1, N_CHANNELS + 1)]
@@ -192,7 +209,7 @@ def output(i: int, x: float, s: SensorState, p: SensorParams) -> float:
     if p.ideal:
         return x
     c = p.channels[i]
-    if c.delay == 0.0 and s.tick % ticks("", c.sample_period, p.h_comm) == 0:
+    if c.delay == 0.0 and s.tick % channel_ticks(p)[i][0] == 0:
         return measure(x, s.w_next[i], c)
     return s.held[i]
 
@@ -204,10 +221,8 @@ def advance(s: SensorState, xs: Sequence[float], m: int, p: SensorParams) -> Non
     if p.ideal:
         s.tick += m
         return
-    h = p.h_comm
     end = s.tick + m
-    for i, c in enumerate(p.channels):
-        n_s, n_d = ticks("", c.sample_period, h), ticks("", c.delay, h)
+    for i, (c, (n_s, n_d)) in enumerate(zip(p.channels, channel_ticks(p))):
         line = s.lines[i]
         first = -(-s.tick // n_s) * n_s  # the first sample tick >= s.tick
         for j in range(first, end, n_s):
