@@ -593,7 +593,7 @@ class StateEstimator:
             self._K_dt = dt
         if self.jump_q > 1.0 and self._K_fast is None and max(self.jump) > 0.0:
             boost = self.jump_boost()
-            self._K_fast = (self.adaptive_gains(dt, boost) if self.adaptive
+            self._K_fast = (self.adaptive_gains(dt, boost, JUMP_AXES) if self.adaptive
                             else self.gains(dt, boost))
 
     def _find_resolution(self, y, last) -> None:
@@ -770,12 +770,18 @@ class StateEstimator:
         b = self.jump_q * (self.sigma_pos / sig) ** 2
         return b if b > 1.0 else 1.0
 
-    def adaptive_gains(self, dt: float, boost: float = 1.0) -> list:
+    def adaptive_gains(self, dt: float, boost: float = 1.0, axes=None) -> list:
         """[K_axis] interpolated at the measured noise level (table cached per process), for
-        the disturbance intensities q_j * boost (est_jump's fast gains: boost = jump_q)."""
+        the disturbance intensities q_j * boost (est_jump's fast gains: boost = jump_q).
+        `axes`: compute only these (the fast gains: only JUMP_AXES blend towards them, and a
+        boost that moves with the noise level makes a new table, whose cells are Riccati
+        solutions, at every call); the others are the current gains self.K."""
         out = []
         tabs = {}
         for j, q in enumerate(self.q_dist):
+            if axes is not None and j not in axes:
+                out.append(self.K[j])
+                continue
             q = q * boost
             tab = tabs.get(q)
             if tab is None:
