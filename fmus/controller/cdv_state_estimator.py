@@ -204,6 +204,8 @@ _GAIN_CACHE: dict = {}
 GRID_POS = (-7.0, -1.0, 13)
 GRID_RATE = (-6.0, 0.0, 13)
 _TABLE_CACHE: dict = {}
+#: gain tables kept per process (each holds the cells solved so far)
+TABLE_CACHE_SIZE = 16
 #: the adaptive gains are re-interpolated every GAIN_EVERY samples (the noise level moves on
 #: the monitor's window, 100 ms; the interpolation costs ~5 us per axis)
 GAIN_EVERY = 8
@@ -241,11 +243,14 @@ def gain_table(dt: float, q_acc: float, q_dist: float, order: int = 1) -> GainTa
     # process (every FMU instance of a process shares this cache)
     dt_key = round(dt, 12)
     key = (dt_key, q_acc, q_dist, order, GRID_POS, GRID_RATE)
-    tab = _TABLE_CACHE.get(key)
+    # least recently used out (the fast gains' boost moves with the noise level: a new
+    # table at each of their updates, which must not push out the tables in steady use)
+    tab = _TABLE_CACHE.pop(key, None)
     if tab is None:
-        if len(_TABLE_CACHE) > 16:
-            _TABLE_CACHE.clear()
-        tab = _TABLE_CACHE[key] = GainTable(dt_key, q_acc, q_dist, order)
+        tab = GainTable(dt_key, q_acc, q_dist, order)
+        if len(_TABLE_CACHE) >= TABLE_CACHE_SIZE:
+            del _TABLE_CACHE[next(iter(_TABLE_CACHE))]
+    _TABLE_CACHE[key] = tab
     return tab
 
 
