@@ -69,7 +69,7 @@ FMU_SOURCES: dict[str, FmuSource] = {
         *(FmuSource(k, f"controller/{k}.py",
                     ("cdv_fmi_base.py", "cdv_fmi_common.py", "plant/cdv_plant_model.py", "controller/cdv_rrbfnn.py",
                      "cdv_autodiff.py", "controller/cdv_chain_core.py",
-                     "controller/cdv_state_estimator.py",
+                     "controller/cdv_state_estimator.py", "controller/cdv_reference.py",
                      "controller/cdv_controller_core.py",
                      "controller/cdv_controller_slave.py"))
           for k in ("IBTSMC", "ABTSMC", "IBC")),

@@ -150,14 +150,14 @@ def tau_max_of(prep: Prepared) -> float | None:
 
 def reference_of(prep: Prepared):
     """x1d(t) of the scenario, for the true tracking error: the controller's built-in
-    reference for trajectory_case 1 or 2 (the one definition, cdv_controller_core.reference),
+    reference for trajectory_case 1 or 2 (the one definition, cdv_reference.reference),
     the input table driving controller.x1d for trajectory_case 0; None otherwise (the
     metrics then use a recorded controller.x1d, if any)."""
     if CONTROLLER not in prep.scenario.components:
         return None
     case = prep.start_value(CONTROLLER, "trajectory_case")
     if case in (1, 2):
-        from ..fmus.controller.cdv_controller_core import reference
+        from ..fmus.controller.cdv_reference import reference
         return lambda t: reference(t, case)[0]
     return prep.bound.sources.get((CONTROLLER, "x1d"))
 

@@ -8,7 +8,7 @@ binding API:
     make_controller(kind, preset="tuned", trajectory_case=1, **overrides) -> Controller
     Controller.reset(t0, x0); Controller.output(t, x, ref=None, tau_s=None) -> dict;
     Controller.advance(t, dt)
-    reference(t, case) -> (x1d, x1d_dot, x1d_ddot)
+    reference(t, case) -> (x1d, x1d_dot, x1d_ddot)   (cdv_reference.py)
 
 Two chains (the `true_chain` lever):
 
@@ -34,11 +34,13 @@ from typing import Optional, Sequence
 
 try:  # inside the package
     from .cdv_chain_core import ChainCore, ChainOptions, ChainSpec
+    from .cdv_reference import reference
     from .cdv_rrbfnn import RRBFNN, default_centres
     from .cdv_state_estimator import StateEstimator
     from ..plant import cdv_plant_model as plant
 except ImportError:  # inside an FMU, where the modules are top-level
     from cdv_chain_core import ChainCore, ChainOptions, ChainSpec
+    from cdv_reference import reference
     from cdv_rrbfnn import RRBFNN, default_centres
     from cdv_state_estimator import StateEstimator
     import cdv_plant_model as plant
@@ -365,21 +367,6 @@ def validate_values(vals: dict) -> None:
     if vals["est_do_rate"] and vals["sampled_do_rate"]:
         raise ValueError("parameter est_do_rate = true needs sampled_do_rate = false "
                          "(two sources of the observers' rate)")
-
-
-# ---------------------------------------------------------------------------------------------
-def reference(t: float, case: int) -> tuple[float, float, float]:
-    """x1d, x1d', x1d'' of Case 1 (Sec. IV.B) or Case 2 (Sec. IV.C); t <= 5 belongs to the first
-    piece of Case 2, t > 15 to the last."""
-    if case == 1:
-        return (1.0 + t, 1.0, 0.0)
-    if case == 2:
-        if t <= 5.0:
-            return (1.0 + 0.1 * t * t, 0.2 * t, 0.2)
-        if t <= 15.0:
-            return (t - 1.5, 1.0, 0.0)
-        return (-0.1 * t * t + 4.0 * t - 24.0, -0.2 * t + 4.0, -0.2)
-    raise ValueError(f"trajectory_case = {case} has no built-in reference (1 or 2)")
 
 
 # ---------------------------------------------------------------------------------------------
