@@ -460,3 +460,54 @@ def test_simulate_fmu_gives_the_pure_functions_numbers(winch_fmu):
     i = np.searchsorted(res["time"], (np.arange(tau.size) + 1) * DT - 1e-12)
     assert np.max(np.abs(res["tau_now"][i] - tau)) < 1e-9
     assert np.max(np.abs(res["p_L"][i] - xs[:, hm.PL])) < 1e-3  # Pa
+
+
+def _textbook_rk4(x, u, omega, h, p, tau_rest=None):
+    """One classical RK4 step on lists of `rhs` (with the load observer's drum speed when
+    tau_rest is given, and the delivered torque's impulse as a last entry when x has one):
+    the generic form the unrolled rk4_steps must equal bit for bit."""
+    base = 3 if tau_rest is None else 4
+    quad = len(x) > base
+
+    def f(xx):
+        if tau_rest is None:
+            d = hm.rhs(0.0, xx[:3], u, omega, p)
+        else:
+            accel = (p.n * p.D_m * xx[hm.PL] + tau_rest) / p.J_load
+            d = hm.rhs(0.0, xx[:3], u, xx[3], p, accel) + [accel]
+        return d + ([p.D_m * hm.saturate(xx[hm.PL], p.p_max)] if quad else [])
+    k1 = f(x)
+    k2 = f([a + 0.5 * h * b for a, b in zip(x, k1)])
+    k3 = f([a + 0.5 * h * b for a, b in zip(x, k2)])
+    k4 = f([a + h * b for a, b in zip(x, k3)])
+    y = [a + h / 6.0 * (b + 2.0 * c + 2.0 * d + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4)]
+    y[hm.PL] = hm.saturate(y[hm.PL], p.p_max)
+    return y
+
+
+@pytest.mark.parametrize("observed", [False, True])
+@pytest.mark.parametrize("quad", [False, True])
+def test_unrolled_rk4_equals_the_textbook_form(observed, quad):
+    """rk4_steps (the integrator's unrolled loop over rhs_function) gives the same floats as
+    the textbook RK4 of `rhs`, through the dead-zone, the saturated spool, the feedforward and
+    the relief limit."""
+    p = hm.HydraulicParams(x_dz=0.05, J_load=200.0 if observed else 0.0, Q_n=0.0439)
+    m, h = p.step_length(DT)
+    x = hm.initial_state() + ([0.2] if observed else []) + ([0.0] if quad else [])
+    seen = set()
+    for k in range(400):
+        u = 700.0 * math.sin(9.0 * k * DT)          # beyond tau_max: the relief acts
+        omega = 0.0 if observed else 0.3 * math.cos(5.0 * k * DT)
+        tau_rest = -50.0 * math.sin(3.0 * k * DT) if observed else None
+        want = x
+        for _ in range(m):
+            want = _textbook_rk4(want, u, omega, h, p, tau_rest)
+        got = hm.rk4_steps(x, u, omega, h, m, p, tau_rest)
+        assert got == want
+        seen |= {"relief" if abs(got[hm.PL]) == p.p_max else "",
+                 "dead-zone" if abs(got[hm.XV]) <= p.x_dz else "",
+                 "saturated" if abs(got[hm.XV]) > 0.95 else ""}
+        x = got
+    # the drum held: the pressure reaches the relief; with the load observer the drum gives
+    # way, the pressure stays below the relief and the spool saturates
+    assert ({"dead-zone", "saturated"} if observed else {"dead-zone", "relief"}) <= seen
