@@ -11,7 +11,8 @@ Measured in one run, so that the ratios compare numbers taken under the same loa
 * whole run: `cdvsim run SCENARIO --no-plots` as a separate process (interpreter start,
   imports, instantiation, recording every variable of the scenario, results.csv, metrics),
   per step of the run, for Case 1 with each controller and the hydraulic scenario;
-* libcosim: the exported Case 1 with each controller in libcosimpy (if installed);
+* libcosim: the exported Case 1 with each controller in libcosimpy (if installed), and the
+  floor's two trivial FMUs in libcosim (its own cost per step, the rows' reference);
 * monolithic: `--mode monolithic` (the same functions without FMI).
 
 Every number is the median of `--repeat` runs; the runs of one repeat are taken one after the
@@ -138,6 +139,31 @@ def whole_run(scenario: str, controller: str | None) -> float:
     return wall / n
 
 
+def libcosim_floor(fmus: dict, steps: int) -> float | None:
+    """Seconds per step of the floor's two trivial FMUs in libcosim, connected as PAIR_CONNECTIONS
+    (None without libcosimpy): libcosim's own cost per step with pythonfmu FMUs, against which
+    its project rows compare (libcosim steps the FMUs from its worker threads)."""
+    try:
+        from libcosimpy.CosimExecution import CosimExecution
+        from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+        from libcosimpy.CosimSlave import CosimLocalSlave
+    except ImportError:
+        return None
+    log_output_level(CosimLogLevel.ERROR)
+    ex = CosimExecution.from_step_size(step_size=round(1e-3 * 1e9))
+    index = {inst: ex.add_local_slave(CosimLocalSlave(str(path), inst)) for inst, path in fmus.items()}
+    refs = {inst: {v.name.decode(): v.reference for v in ex.slave_variables(i)}
+            for inst, i in index.items()}
+    for (si, sv), (di, dv) in PAIR_CONNECTIONS:
+        ex.connect_real_variables(index[si], refs[si][sv], index[di], refs[di][dv])
+    t0 = time.perf_counter()
+    ok = ex.simulate_until(target_time=round(steps * 1e-3 * 1e9))
+    wall = time.perf_counter() - t0
+    if not ok:
+        raise RuntimeError("libcosim run of the floor FMUs failed")
+    return wall / steps
+
+
 def libcosim_run(scenario: str, controller: str, steps: int) -> float | None:
     """Seconds per step of the exported scenario in libcosim (None without libcosimpy)."""
     try:
@@ -177,6 +203,8 @@ def bench(repeat: int = 3, plain_seconds: float = 5.0, controllers=CONTROLLERS,
         floor = floor_pair(Path(tmp))
         jobs = {"floor": lambda: plain_loop(floor, PAIR_CONNECTIONS, {}, steps,
                                             algorithm="jacobi")}
+        if cosim:
+            jobs["libcosim floor"] = lambda: libcosim_floor(floor, steps)
         pairs = {}
         for c in controllers:
             pairs[c] = scenario_pair(scenario, c, pair=True)
@@ -206,6 +234,10 @@ def bench(repeat: int = 3, plain_seconds: float = 5.0, controllers=CONTROLLERS,
         out["ratios"][f"plain {name} / floor"] = us[f"plain {name}"] / fl
         if whole:
             out["ratios"][f"whole {name} / plain {name}"] = us[f"whole {name}"] / us[f"plain {name}"]
+    if cosim and us.get("libcosim floor"):
+        for c in controllers:
+            if us.get(f"libcosim {c}") is not None:
+                out["ratios"][f"libcosim {c} / libcosim floor"] = us[f"libcosim {c}"] / us["libcosim floor"]
     return out
 
 

@@ -53,6 +53,10 @@ def test_bench_short(tmp_path, capsys):
     # the project's FMUs do more than the trivial ones
     assert us["plain IBTSMC"] > us["floor"]
     assert b["ratios"]["plain IBTSMC / floor"] == pytest.approx(us["plain IBTSMC"] / us["floor"])
+    if us.get("libcosim floor") is not None:   # libcosimpy installed: its own floor, and ours
+        assert 0 < us["libcosim floor"] < us["libcosim IBTSMC"]
+        assert b["ratios"]["libcosim IBTSMC / libcosim floor"] == pytest.approx(
+            us["libcosim IBTSMC"] / us["libcosim floor"])
 
 
 def test_reproduce_bad_input(tmp_path, capsys):
