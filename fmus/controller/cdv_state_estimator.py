@@ -400,6 +400,7 @@ class StateEstimator:
         self.q_dist = tuple(float(v) for v in q_dist)
         self.order = int(order)
         self.h_internal = h_internal
+        self._pred_steps = None   # (dt, m, h) of the last step size (plain data: FMU state)
         self.adaptive = bool(adaptive)
         self.window = float(window)
         self.delays = tuple(float(v) for v in delays)
@@ -549,14 +550,20 @@ class StateEstimator:
             dd = [0.0, 0.0, 0.0]
         d2, d4, d6 = d0
         r2, r4, r6 = dd
-        m = plant.substeps(dt, self.h_internal)
-        h = dt / m
+        steps = self._pred_steps
+        if steps is None or steps[0] != dt:   # (m, h) of this step size
+            m = plant.substeps(dt, self.h_internal)
+            steps = self._pred_steps = (dt, m, dt / m)
+        _, m, h = steps
         fn = prediction_function(self.p)
-        x = list(x_post)
-        for k in range(m):
-            s0 = k * h
-            x = fn((*x, tau_s, d2, d4, d6, r2, r4, r6, s0, s0 + 0.5 * h, s0 + h, h))
-        x = list(x)
+        if m == 1:   # (s0 = 0 * h, s0 + 0.5 h, s0 + h: the same floats)
+            x = list(fn((*x_post, tau_s, d2, d4, d6, r2, r4, r6, 0.0, 0.5 * h, h, h)))
+        else:
+            x = list(x_post)
+            for k in range(m):
+                s0 = k * h
+                x = fn((*x, tau_s, d2, d4, d6, r2, r4, r6, s0, s0 + 0.5 * h, s0 + h, h))
+            x = list(x)
         x1, x2, x3, x4, x5, x6 = x
         d = [d2 + dt * r2, d4 + dt * r4, d6 + dt * r6]
         if not math.isfinite(x1 + x2 + x3 + x4 + x5 + x6 + d[0] + d[1] + d[2] + r2 + r4 + r6):
