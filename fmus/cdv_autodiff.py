@@ -204,7 +204,7 @@ class Node:
         return self._op("powc", self.k, float(c))
 
     def __bool__(self):
-        raise TypeError("a traced value has no truth value: branch with sat/abs/sign instead")
+        raise TypeError("a traced value has no truth value: branch with sat/abs/sign/pos instead")
 
     __lt__ = __le__ = __gt__ = __ge__ = __bool__
 

@@ -337,7 +337,7 @@ def prediction_function(p: plant.PlantParams):
     """One RK4 step of the prediction (`_model_f` through cdv_plant_model.rk4_stages) for the
     known model p, compiled to straight-line code (cdv_plant_model.compile_rk4; the same
     operations as on floats): fn((x1..x6, tau_s, d2, d4, d6, d2', d4', d6', s0, sm, s1, h))
-    -> x after the step. Where p cannot be traced (slack cables), rk4_stages on floats."""
+    -> x after the step. Where p cannot be traced (a branch on the state), rk4_stages on floats."""
     entry = _PREDICTIONS.get(id(p))
     if entry is not None and entry[0] is p:
         return entry[1]
