@@ -300,3 +300,30 @@ def test_measured_tau_s_option_equals_the_internal_saturation_when_they_agree():
     assert a.core.S == b.core.S
     j = a.core.idx["phi4"]
     assert c.core.S[j] != a.core.S[j]
+
+
+@pytest.mark.parametrize("kind", ["IBTSMC", "ABTSMC", "IBC"])
+def test_a_second_output_with_another_torque_equals_a_fresh_one(kind):
+    """A master that sets the measured torque after reading u (every actuator scenario) calls
+    output() twice per instant: the second call, which recomputes only the torque terms,
+    gives what a single call with that torque gives, and the two controllers stay equal."""
+    a = cc.make_controller(kind, "tuned", 2)
+    b = cc.make_controller(kind, "tuned", 2)
+    p = pm.PlantParams()
+    x = [0.0] * 6
+    a.reset(0.0, x)
+    b.reset(0.0, x)
+    h = 1e-3
+    for k in range(600):
+        t = k * h
+        first = a.output(t, x, tau_s=0.0)
+        tau = pm.saturate(first["u"], p.tau_max) * 0.9   # an actuator that lags
+        again = a.output(t, x, tau_s=tau)
+        once = b.output(t, x, tau_s=tau)
+        assert again == once
+        assert first["u"] == once["u"] and first["tau_s_used"] == 0.0 != tau
+        a.advance(t, h)
+        b.advance(t, h)
+        assert a.core.S == b.core.S
+        x = pm.advance(t, x, tau, h, p, 2)
+    assert abs(x[0] - cc.reference(600 * h, 2)[0]) < 1.0   # a loop that tracks, not a blow-up

@@ -569,7 +569,7 @@ class ChainCore:
         """z_1..z_n, alpha_1..alpha_{n-1}, estimates, the rates of the states, u, s, tau_s, Du
         (a ChainResult: res["z"][i], res["dhat"][i], res["u"], ...). ref = (x1d, x1d', x1d'',
         ...): missing higher derivatives are 0. Pure in its arguments."""
-        G, opt, n, idx = self.G, self.opt, self.n, self.idx
+        n = self.n
         S = self.S if S is None else S
         if len(x) != self.spec.n_states:
             raise ValueError(f"the state has {len(x)} entries, the chain {self.spec.n_states}")
@@ -581,7 +581,14 @@ class ChainCore:
         aux = self.aux
         inputs = [t, *x, *r, *S, self._tau_prev, *[aux[a] for a in self.spec.aux_names],
                   *[dr.get(i, 0.0) for i in self._even_inner]]
-        o = fn(inputs)
+        return self._torque_terms(fn(inputs), S, tau_meas, tau_m)
+
+    def _torque_terms(self, o, S, tau_meas, tau_m) -> "ChainResult":
+        """The ChainResult of the compiled function's outputs o: the applied torque tau_s
+        (sat(u) or the measured tau_meas) and what depends on it (Du, the observer of the
+        last step, the integral, the anti-windup state's rate). u, s and every other chain
+        value do not depend on the applied torque (it enters through the states only)."""
+        G, opt, n, idx = self.G, self.opt, self.n, self.idx
         off = self._off
         s, u = o[off["s"]], o[off["u"]]
         rates = list(o[off["rates"]:])
@@ -648,6 +655,18 @@ class ChainCore:
                 self._dhat_rate = {i: (now[i] - prev[i]) / (t - tp) for i in now}
             self._dhat_pending = (t, now)
         res = self.evaluate(t, x, ref, tau_meas=tau_meas)
+        self._last = res
+        return res
+
+    def retorque(self, tau_meas: Optional[float]) -> "ChainResult":
+        """The last output() again with another measured torque (a master that sets tau_s
+        after reading u: every actuator scenario): only the torque-dependent terms are
+        recomputed, the chain itself is not (the same values as output() with the same
+        t, x, ref and this tau_meas)."""
+        last = self._last
+        if last is None:
+            raise RuntimeError("retorque() before output()")
+        res = self._torque_terms(last.o, self.S, tau_meas, None)
         self._last = res
         return res
 

@@ -501,6 +501,7 @@ class Controller:
         self.rho = 1.0          # est_radius: the angle scale R_true / R
         self._y = None          # the last raw measurement (the estimator's noise monitor)
         self._last = None
+        self._again = None      # ((t, x, ref), chain state x, x1d..) of the last output()
         # the outputs taken from the chain's compiled results, by position
         off, n = self.core._off, self.core.n
         if self.true_chain:   # z4, z5, d4_hat, IE4 are not chain values here
@@ -525,6 +526,7 @@ class Controller:
         self.mon["phi4"] = -self.vals["lambda4"] * x0[3]
         self.mon["d4_hat"] = 0.0
         self._last = None
+        self._again = None
         self._t0 = float(t0)
         self._e0 = None     # initial tracking error, fixed at the first output()
 
@@ -541,6 +543,13 @@ class Controller:
                 if not math.isfinite(v):
                     raise ValueError(f"input {name} = {v} is not finite at t = {t:.9g} s")
         x = [float(v) for v in x]
+        key = (t, x, ref)
+        again = self._again
+        if again is not None and again[0] == key:
+            # the same instant and inputs, another measured torque (a master that sets tau_s
+            # after reading u): everything before the torque terms is a function of (t, x,
+            # ref) and of states that only advance() moves, so only those terms are redone
+            return self._outputs(self.core.retorque(tau_s), again[1], again[2], t)
         y_raw = x
         if self._radius:           # the angles as the nominal radius sees the cables
             r = self.rho
@@ -575,6 +584,12 @@ class Controller:
         if self.true_chain:   # the monitor's estimate enters the flow of the derivatives
             self.core.aux["d4_hat"] = self.mon["d4_hat"]
         res = self.core.output(t, x, ref, tau_meas=tau_s, uncertainty=unc, rate_weight=wts)
+        self._again = (key, x, ref_d)
+        return self._outputs(res, x, ref_d, t)
+
+    def _outputs(self, res, x, ref_d, t) -> dict:
+        """The outputs of the chain's result res at the state x the chain used and the
+        reference ref_d (z1 = x1 - x1d)."""
         o = res.o
         # the output z1 is the tracking error x1 - x1d itself
         out = {"u": res.u, "z1": x[0] - ref_d[0], "s": res.s, "w": self.core.S[self._jw]}
@@ -680,6 +695,7 @@ class Controller:
     def advance(self, t: float, dt: float) -> None:
         if self._last is None:
             raise RuntimeError("advance() before output()")
+        self._again = None
         self.core.advance(t, dt)
         if self.est is not None:   # the estimate's prior at t + dt, with the torque applied
             if self._radius:       # the scale of this sample's correction (rho moves below)
