@@ -290,39 +290,43 @@ def rk4_steps(x: State, u: float, omega: float, h: float, m: int, p: HydraulicPa
     if observed:
         nD, J = p.n * p.D_m, p.J_load
     for _ in range(m):
-        # the stages: k = (x_v', p_L', z'), a = w' (observed), i = the impulse's rate
+        # the stages j = 1..4: (vj, pj, zj) = (x_v', p_L', z'), aj = w' (observed), ij = the
+        # impulse's rate D_m sat(p_L)
         if observed:
             a1 = (nD * pl + tau_rest) / J
-            k1 = f(xv, pl, z, w, a1, tau_ref)
+            v1, p1, z1 = f(xv, pl, z, w, a1, tau_ref)
             i1 = D_m * saturate(pl, p_max)
-            v, q, y, ww = xv + hh * k1[0], pl + hh * k1[1], z + hh * k1[2], w + hh * a1
+            q = pl + hh * p1
+            ww = w + hh * a1
             a2 = (nD * q + tau_rest) / J
-            k2 = f(v, q, y, ww, a2, tau_ref)
+            v2, p2, z2 = f(xv + hh * v1, q, z + hh * z1, ww, a2, tau_ref)
             i2 = D_m * saturate(q, p_max)
-            v, q, y, ww = xv + hh * k2[0], pl + hh * k2[1], z + hh * k2[2], w + hh * a2
+            q = pl + hh * p2
+            ww = w + hh * a2
             a3 = (nD * q + tau_rest) / J
-            k3 = f(v, q, y, ww, a3, tau_ref)
+            v3, p3, z3 = f(xv + hh * v2, q, z + hh * z2, ww, a3, tau_ref)
             i3 = D_m * saturate(q, p_max)
-            v, q, y, ww = xv + h * k3[0], pl + h * k3[1], z + h * k3[2], w + h * a3
+            q = pl + h * p3
+            ww = w + h * a3
             a4 = (nD * q + tau_rest) / J
-            k4 = f(v, q, y, ww, a4, tau_ref)
+            v4, p4, z4 = f(xv + h * v3, q, z + h * z3, ww, a4, tau_ref)
             i4 = D_m * saturate(q, p_max)
             w = w + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
         else:
-            k1 = f(xv, pl, z, omega, 0.0, tau_ref)
+            v1, p1, z1 = f(xv, pl, z, omega, 0.0, tau_ref)
             i1 = D_m * saturate(pl, p_max)
-            q = pl + hh * k1[1]
-            k2 = f(xv + hh * k1[0], q, z + hh * k1[2], omega, 0.0, tau_ref)
+            q = pl + hh * p1
+            v2, p2, z2 = f(xv + hh * v1, q, z + hh * z1, omega, 0.0, tau_ref)
             i2 = D_m * saturate(q, p_max)
-            q = pl + hh * k2[1]
-            k3 = f(xv + hh * k2[0], q, z + hh * k2[2], omega, 0.0, tau_ref)
+            q = pl + hh * p2
+            v3, p3, z3 = f(xv + hh * v2, q, z + hh * z2, omega, 0.0, tau_ref)
             i3 = D_m * saturate(q, p_max)
-            q = pl + h * k3[1]
-            k4 = f(xv + h * k3[0], q, z + h * k3[2], omega, 0.0, tau_ref)
+            q = pl + h * p3
+            v4, p4, z4 = f(xv + h * v3, q, z + h * z3, omega, 0.0, tau_ref)
             i4 = D_m * saturate(q, p_max)
-        xv = xv + h6 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
-        pl = saturate(pl + h6 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]), p_max)
-        z = z + h6 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
+        xv = xv + h6 * (v1 + 2.0 * v2 + 2.0 * v3 + v4)
+        pl = saturate(pl + h6 * (p1 + 2.0 * p2 + 2.0 * p3 + p4), p_max)
+        z = z + h6 * (z1 + 2.0 * z2 + 2.0 * z3 + z4)
         if quad:
             imp = imp + h6 * (i1 + 2.0 * i2 + 2.0 * i3 + i4)
     out = [xv, pl, z]
