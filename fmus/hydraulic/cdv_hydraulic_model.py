@@ -337,12 +337,6 @@ def rk4_steps(x: State, u: float, omega: float, h: float, m: int, p: HydraulicPa
     return out
 
 
-def rk4_step(t: float, x: State, u: float, omega: float, h: float,
-             p: HydraulicParams, tau_rest: float | None = None) -> list[float]:
-    """One classical RK4 step (`rk4_steps` with m = 1; the model is autonomous: t unused)."""
-    return rk4_steps(x, u, omega, h, 1, p, tau_rest)
-
-
 class DelayLine:
     """Transport delay T_d of a command held piecewise constant on the communication grid.
 
