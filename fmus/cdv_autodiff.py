@@ -401,7 +401,12 @@ def generate_source(tape: Tape, leaves: Sequence[Node], outputs: Sequence, fname
     for k in used_leaves:
         if k not in leaf_pos:
             raise ValueError(f"leaf {ops[k][1]} is not among the inputs")
-        lines.append(f"    v{k} = inputs[{leaf_pos[k]}]")
+    # the inputs unpacked at once (one UNPACK_SEQUENCE instead of a subscript per leaf);
+    # an input no output needs is bound to `_`
+    used = set(used_leaves)
+    if leaves:
+        targets = ", ".join(f"v{leaf.k}" if leaf.k in used else "_" for leaf in leaves)
+        lines.append(f"    {targets}, = inputs")
     for k in order:
         op = ops[k]
         if op[0] in ("leaf", "const"):

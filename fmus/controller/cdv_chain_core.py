@@ -297,6 +297,14 @@ class ChainCore:
                      "est": 2 * n - 1 + 2 * m, "y": 2 * n - 1 + 3 * m, "xi": 2 * n - 1 + 4 * m,
                      "f_n": 3 * n - 1 + 4 * m, "s": 3 * n + 4 * m, "u": 3 * n + 4 * m + 1,
                      "rates": 3 * n + 4 * m + 2}
+        # _torque_terms' positions and gains (none of them an inner observer's bandwidth,
+        # the only gains set_fast switches)
+        off, G = self._off, self.G
+        observer_n = options.estimator == "IE" and options.use_observer
+        self._tt = (off["s"], off["u"], off["rates"], idx[f"phi{n}"] if observer_n else None,
+                    G[f"lambda{n}"] if observer_n else None, off["f_n"], off["y"] + m - 1,
+                    off["dhat"] + m - 1, idx["I"], options.clamp_integral, idx["w"],
+                    options.anti_windup, options.aw_start, G.get("tau_m"), G.get("mu_aw"), G.get("k_aw"))
         self._est_fn = {}       # fast -> the compiled observer model (uncertainty_input)
         if self._ext_uncertainty:
             self._phi_pos = {i: k for k, (_, _, i) in enumerate(self._phi)}
@@ -588,34 +596,32 @@ class ChainCore:
         (sat(u) or the measured tau_meas) and what depends on it (Du, the observer of the
         last step, the integral, the anti-windup state's rate). u, s and every other chain
         value do not depend on the applied torque (it enters through the states only)."""
-        G, opt, n, idx = self.G, self.opt, self.n, self.idx
-        off = self._off
-        s, u = o[off["s"]], o[off["u"]]
-        rates = list(o[off["rates"]:])
-        tm = G["tau_m"] if tau_m is None else tau_m
+        (j_s, j_u, j_r, j_phi, lam_n, j_fn, j_yn, j_dn, j_I, clamp, j_w, aw, aw_start, tm0,
+         mu_aw, k_aw) = self._tt
+        s, u = o[j_s], o[j_u]
+        rates = list(o[j_r:])
+        tm = tm0 if tau_m is None else tau_m
         if tau_meas is None:
             tau_s = tm if u >= tm else (-tm if u <= -tm else u)
         else:
             tau_s = tau_meas
         du = tau_s - u
         g = self.spec.g
-        if opt.estimator == "IE" and opt.use_observer:   # DO (70): g u + g Du = g tau_s
-            m = n // 2
-            rates[idx[f"phi{n}"]] = -G[f"lambda{n}"] * (g * tau_s + o[off["f_n"]]
-                                                      + o[off["y"] + m - 1] + o[off["dhat"] + m - 1])
-        rates[idx["I"]] = 0.0 if (opt.clamp_integral and du != 0.0) else o[n - 1]
+        if j_phi is not None:   # DO (70): g u + g Du = g tau_s
+            rates[j_phi] = -lam_n * (g * tau_s + o[j_fn] + o[j_yn] + o[j_dn])
+        rates[j_I] = 0.0 if (clamp and du != 0.0) else o[self.n - 1]
         # anti-windup (68): c = |g s Du| + Du^2/2 kept for the semi-implicit update
         aw_c = abs(g * s * du) + 0.5 * du * du
-        wv = S[idx["w"]]
-        if not opt.anti_windup:
-            rates[idx["w"]] = 0.0
-        elif abs(wv) >= G["mu_aw"]:
-            rates[idx["w"]] = -G["k_aw"] * wv - aw_c * wv / (wv * wv) + du
-        elif opt.aw_start:
-            rates[idx["w"]] = -G["k_aw"] * wv + du
+        wv = S[j_w]
+        if not aw:
+            rates[j_w] = 0.0
+        elif abs(wv) >= mu_aw:
+            rates[j_w] = -k_aw * wv - aw_c * wv / (wv * wv) + du
+        elif aw_start:
+            rates[j_w] = -k_aw * wv + du
         else:
-            rates[idx["w"]] = 0.0
-        return ChainResult(n, off, o, u, s, tau_s, du, aw_c, rates)
+            rates[j_w] = 0.0
+        return ChainResult(self.n, self._off, o, u, s, tau_s, du, aw_c, rates)
 
     # ------------------------------------------------------------------------------------
     def output(self, t, x, ref, tau_meas=None, uncertainty: Optional[dict] = None,
