@@ -327,3 +327,40 @@ def test_a_second_output_with_another_torque_equals_a_fresh_one(kind):
         assert a.core.S == b.core.S
         x = pm.advance(t, x, tau, h, p, 2)
     assert abs(x[0] - cc.reference(600 * h, 2)[0]) < 1.0   # a loop that tracks, not a blow-up
+
+
+@pytest.mark.parametrize("kind", ["IBTSMC", "ABTSMC", "IBC"])
+def test_instances_of_one_parameter_set_share_the_traced_chain(kind, monkeypatch):
+    """The chain is traced once per parameter set and process: a second controller of the
+    same kind, gains and known model reuses the first one's compiled functions and computes
+    what a freshly traced one computes, bit for bit; another gain or another known model is
+    another trace."""
+    from cdvsim.fmus.controller import cdv_chain_core as chc
+
+    def run(c, steps=300):
+        p = pm.PlantParams()
+        x = [0.0] * 6
+        c.reset(0.0, x)
+        rows = []
+        for k in range(steps):
+            out = c.output(k * 1e-3, x)
+            c.advance(k * 1e-3, 1e-3)
+            x = pm.advance(k * 1e-3, x, out["u"], 1e-3, p, 1)
+            rows.append(out)
+        return rows
+
+    monkeypatch.setattr(chc, "_TRACES", {})
+    first = cc.make_controller(kind, "tuned", 1)
+    again = cc.make_controller(kind, "tuned", 1)
+    assert again.core._compiled is first.core._compiled and len(chc._TRACES) == 1
+    other_gain = cc.make_controller(kind, "tuned", 1, k1=first.vals["k1"] * 1.5)
+    other_model = cc.Controller(kind, first.vals, 1, pm.PlantParams(M=120.0))
+    assert other_gain.core._compiled is not first.core._compiled
+    assert other_model.core._compiled is not first.core._compiled
+    assert len(chc._TRACES) == 3
+    shared = run(again)
+    monkeypatch.setattr(chc, "_TRACES", {})
+    fresh = cc.make_controller(kind, "tuned", 1)
+    assert fresh.core._compiled is not first.core._compiled
+    assert run(fresh) == shared
+    assert run(other_gain) != shared

@@ -177,6 +177,11 @@ class _FiniteDifference:
         return (at(h) - at(-h)) / (2 * h)
 
 
+#: the compiled functions of a trace_key (ChainCore), per process: (chains, observer models)
+_TRACES: dict = {}
+TRACE_CACHE_SIZE = 8
+
+
 class ChainResult:
     """One evaluation of the chain: the compiled function's outputs `o` and the values that
     depend on the applied torque. Read as res.u, res.s, res.tau_s, res.du, res.aw_c, res.rates,
@@ -215,9 +220,14 @@ class ChainCore:
     (ADAPTIVE), k_aw, mu_aw, tau_m."""
 
     def __init__(self, spec: ChainSpec, gains: dict, options: ChainOptions,
-                 rbfs: Optional[dict] = None, fast_gains: Optional[dict] = None):
+                 rbfs: Optional[dict] = None, fast_gains: Optional[dict] = None,
+                 trace_key=None):
         """fast_gains: other bandwidths lambda_i of inner observers ({"lambda2": 600.0}), the
-        chain compiled for them as well; `set_fast` switches between the two sets."""
+        chain compiled for them as well; `set_fast` switches between the two sets.
+        trace_key: a hashable value that determines every argument (the caller's parameters,
+        e.g. the controller kind, its gains and the known model): the instances of one key in
+        a process share the compiled functions (pure functions of their inputs), traced by
+        the first of them (about 20 ms per instance otherwise: a sweep's every run)."""
         self.spec = spec
         self.n = spec.n
         self.G = dict(gains)
@@ -310,17 +320,25 @@ class ChainCore:
             self._phi_pos = {i: k for k, (_, _, i) in enumerate(self._phi)}
         self._two = ((options.sampled_do_rate or options.uncertainty_input)
                      and options.estimator == "IE" and options.derivative == "exact")
-        base = self.G
-        for f in ((False, True) if self._switching else (False,)):
-            # each set's functions traced with its bandwidths (the tape folds the gains)
-            self.G = self._gains_of(base, f)
-            self.fast = f
-            if self._ext_uncertainty:
-                self._est_fn[f] = self._observer_model()
-            self._function(False)
-            if self._two:
-                self._function(True)
-        self.G, self.fast = base, False
+        shared = _TRACES.pop(trace_key, None) if trace_key is not None else None
+        if shared is not None:
+            self._compiled, self._est_fn = shared
+        else:
+            base = self.G
+            for f in ((False, True) if self._switching else (False,)):
+                # each set's functions traced with its bandwidths (the tape folds the gains)
+                self.G = self._gains_of(base, f)
+                self.fast = f
+                if self._ext_uncertainty:
+                    self._est_fn[f] = self._observer_model()
+                self._function(False)
+                if self._two:
+                    self._function(True)
+            self.G, self.fast = base, False
+        if trace_key is not None:   # least recently used out
+            if shared is None and len(_TRACES) >= TRACE_CACHE_SIZE:
+                del _TRACES[next(iter(_TRACES))]
+            _TRACES[trace_key] = (self._compiled, self._est_fn)
 
     def _observer_model(self):
         """The observers' drive q_i = xi_{i+1} + f_i and own model est_i = W_i'Phi_i +

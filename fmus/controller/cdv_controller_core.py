@@ -482,7 +482,12 @@ class Controller:
                              and vals["est_jump_lambda"] > 1.0 and opt.estimator == "IE"
                              and opt.use_observer)
         fast = {"lambda2": gains["lambda2"] * vals["est_jump_lambda"]} if self._jump_lambda else None
-        self.core = ChainCore(spec, gains, opt, rbfs, fast_gains=fast)
+        try:   # what determines the chain: the kind, every parameter, the known model
+            key = (kind, tuple(sorted(self.vals.items())), self.p)
+            hash(key)
+        except TypeError:
+            key = None
+        self.core = ChainCore(spec, gains, opt, rbfs, fast_gains=fast, trace_key=key)
         self.est = None
         if vals["state_estimator"]:
             self.est = StateEstimator(self.p, vals["est_sigma_pos"], vals["est_sigma_rate"],

@@ -330,7 +330,8 @@ LATENCY_MARGIN = 4.0
 #: the longest sensor latency accepted, s (a channel this late carries a bandwidth <= 0.025 1/s)
 MAX_DELAY = 10.0
 
-_PREDICTIONS: dict = {}
+_PREDICTIONS: dict = {}            # id(p) -> (p, function): the lookup of every step
+_PREDICTIONS_BY_VALUE: dict = {}   # p -> function
 
 
 def prediction_function(p: plant.PlantParams):
@@ -341,6 +342,14 @@ def prediction_function(p: plant.PlantParams):
     entry = _PREDICTIONS.get(id(p))
     if entry is not None and entry[0] is p:
         return entry[1]
+    # another instance of equal parameters (a frozen dataclass: equal fields, equal hash),
+    # e.g. the next run of a sweep in this process: its function, not a new trace
+    fn = _PREDICTIONS_BY_VALUE.get(p)
+    if fn is not None:
+        if len(_PREDICTIONS) > 16:
+            _PREDICTIONS.clear()
+        _PREDICTIONS[id(p)] = (p, fn)
+        return fn
     try:
         def traced(v):
             return plant.nominal_accelerations(v[:6], v[6], p)
@@ -354,6 +363,9 @@ def prediction_function(p: plant.PlantParams):
     if len(_PREDICTIONS) > 16:
         _PREDICTIONS.clear()
     _PREDICTIONS[id(p)] = (p, fn)   # p held: its id is not reused while the entry lives
+    if len(_PREDICTIONS_BY_VALUE) > 16:
+        _PREDICTIONS_BY_VALUE.clear()
+    _PREDICTIONS_BY_VALUE[p] = fn
     return fn
 
 
