@@ -397,11 +397,13 @@ def test_latency_sums_equal_the_direct_sums_and_cost_no_more_for_long_latencies(
         se.StateEstimator(p, 1e-3, 1e-2, 0.0, (0.01,) * 3, delays=(0.0, 0.0, 11.0, 0.0, 0.0, 0.0))
 
 
-def _jump_run(jump_q, sigma_pos=1e-4, t_end=1.0, t_step=0.5, step=2.8, seed=5):
+def _jump_run(jump_q, sigma_pos=1e-4, t_end=1.0, t_step=0.5, step=2.8, seed=5, sigma_rate=None,
+              lag=0):
     """The plant's known model moving from x = (0, 0.5, 0, 0.5, 0, 0.5) (measurements that
     change at every sample) with no torque, d2 stepping by `step`
     m/s^2 at t_step, measured at 1 kHz with white noise sigma_pos (the realistic suite's draw
-    wire), the rates with 1 cm/s or 1 mrad/s; the default preset's estimator (with jump_q).
+    wire), the rates with 1 cm/s or 1 mrad/s (or sigma_rate), every channel `lag` samples late
+    and the filter told so (est_delay); the default preset's estimator (with jump_q).
     Returns t, d2_hat, the vehicle's jump weight. The body follows the filter's own model
     exactly (its prediction function with the true d2), so d2 is all the filter has to find."""
     v = cc.preset_values("IBTSMC", "tuned")
@@ -410,16 +412,19 @@ def _jump_run(jump_q, sigma_pos=1e-4, t_end=1.0, t_step=0.5, step=2.8, seed=5):
                             (v["est_q2"], v["est_q4"], v["est_q6"]), adaptive=True,
                             window=v["est_noise_window"], jump_q=jump_q,
                             jump_level=v["est_jump_level"], jump_window=v["est_jump_window"],
-                            jump_hold=v["est_jump_hold"])
+                            jump_hold=v["est_jump_hold"], delays=(lag * H,) * 6)
     fn = se.prediction_function(p)
     rng = np.random.default_rng(seed)
     x = [0.0, 0.5, 0.0, 0.5, 0.0, 0.5]
     est.reset(x)
-    sig = [sigma_pos, 1e-2, 1e-4, 1e-3, 1e-4, 1e-3]
+    sr = [1e-2, 1e-3, 1e-3] if sigma_rate is None else [sigma_rate] * 3
+    sig = [sigma_pos, sr[0], 1e-4, sr[1], 1e-4, sr[2]]
+    past = [list(x)] * (lag + 1)     # the states of the last lag + 1 samples
     T, DH, M = [], [], []
     for k in range(int(round(t_end / H))):
         t = k * H
-        y = list(np.asarray(x) + np.asarray(sig) * rng.standard_normal(6))
+        past = past[1:] + [list(x)]
+        y = list(np.asarray(past[0]) + np.asarray(sig) * rng.standard_normal(6))
         post = est.correct(y)
         T.append(t); DH.append(post[1][0]); M.append(est.jump[0])
         est.predict(post, 0.0, H, y=y)
@@ -455,6 +460,46 @@ def test_jump_detection_is_off_on_noise_free_measurements():
     window: below 1e-6 m after about 1.4 s; the step at 2 s."""
     t, dh, m = _jump_run(100.0, sigma_pos=0.0, t_end=2.5, t_step=2.0)
     assert not m[t >= 1.6].any()
+
+
+def test_jump_detection_is_off_behind_a_late_but_exact_sensor():
+    """A declared latency (est_delay) floors the noise level the gains count, so that a late
+    channel's bandwidth stays below 1 / (4 D); it does not make a noise-free measurement noisy:
+    the detection (and D10's fast observer with it, six times the vehicle observer's
+    bandwidth, which made Case 2 diverge behind an exact sensor 2 ms late: 137 m) stays off,
+    as without the latency. Behind 0.1 mm of noise, 2 ms late, it still fires on the step."""
+    t, dh, m = _jump_run(100.0, sigma_pos=0.0, sigma_rate=0.0, t_end=2.5, t_step=2.0, lag=2)
+    assert not m[t >= 1.6].any()
+    t, dh, m = _jump_run(100.0, t_end=1.0, t_step=0.5, lag=2)
+    assert (m[(t >= 0.5) & (t < 0.6)] == 1.0).any()
+
+
+def test_the_fast_observer_waits_for_a_timely_vehicle_position():
+    """D10's fast vehicle observer (lambda2 * est_jump_lambda = 600 1/s) only while the declared
+    latency of the vehicle's position times that bandwidth is at most JUMP_LAMBDA_LATENCY:
+    on behind the realistic suite's 1 ms (0.6), off from 2 ms (1.2)."""
+    on = cc.make_controller("IBTSMC", "tuned", 2, est_delay1=0.001)
+    off = cc.make_controller("IBTSMC", "tuned", 2, est_delay1=0.002)
+    assert on._jump_lambda and not off._jump_lambda
+    assert on.core._switching and not off.core._switching
+    assert cc.make_controller("IBTSMC", "tuned", 2, est_delay2=0.05)._jump_lambda   # a late DVL
+
+
+def test_case2_survives_the_switch_behind_late_sensors_that_are_declared():
+    """Case 2 behind 0.1 mm / 1 mm/s noise (a tenth of row 2), every channel 3 ms late and the
+    latency declared (est_delay1..6): with D10's fast observer on, the switch at 15 s made the
+    run diverge (147 m over [10, 20] s, at 3 ms as at 5 ms); off (lambda2 * 6 * 3 ms = 1.8 >
+    JUMP_LAMBDA_LATENCY) it tracks (1.47 cm; docs/robustness.md, latency). Run to 17 s: the
+    switch and 2 s after it."""
+    from cdvsim.master import run_cmd
+    sets = []
+    for i, s in enumerate((1e-4, 1e-3, 1e-4, 1e-3, 1e-4, 1e-3), 1):
+        sets += [f"sensors.sigma{i}={s}", f"sensors.delay{i}=0.003",
+                 f"controller.est_delay{i}=0.003"]
+    prep = run_cmd.prepare("case2_sensors", None, None, sets)
+    res = run_cmd.execute(run_cmd.shorten(prep, 17.0), "monolithic")
+    summ = run_cmd.summary(prep, res, "monolithic")
+    assert res.status == "ok" and summ["errors"]["x1_true"]["max_abs"] < 0.02
 
 
 def _quantized_case2(t_end):

@@ -304,6 +304,12 @@ ACT_SEPARATION = 0.1
 #: est_jump_lambda acts while the estimator's fast-gain weight on the vehicle's axis exceeds
 #: this (it is 1 at a detection and decays with est_jump_hold: for 0.6 s after the last one)
 JUMP_LAMBDA_WEIGHT = 0.05
+#: est_jump_lambda only while the declared latency of the vehicle's position (est_delay1)
+#: times the fast bandwidth (lambda2 * est_jump_lambda) is at most this (rad: the phase lag of
+#: the latency at that bandwidth). Measured, Case 2 behind 0.1 mm / 1 mm/s noise, every
+#: channel late and declared: 1 ms (0.6, the realistic suite) it helps; 2 ms (1.2) it raised
+#: the RMS torque from 58 to 100 N.m; 3 and 4 ms (1.8, 2.4) diverged (1.47, 1.49 cm without)
+JUMP_LAMBDA_LATENCY = 1.0
 
 
 def actuator_scaled(vals: dict, kind: str) -> dict:
@@ -477,10 +483,13 @@ class Controller:
         spec = _true_spec(self.p) if self.true_chain else _paper_spec(self.p)
         rbfs = _rbfs(vals, self.true_chain) if opt.estimator == "IE" else None
         gains = _core_gains(actuator_scaled(vals, kind), self.true_chain)
-        # D10: the vehicle observer's bandwidth raised while a jump of d2 shows (est_jump_lambda)
+        # D10: the vehicle observer's bandwidth raised while a jump of d2 shows (est_jump_lambda),
+        # not behind a vehicle position later than that bandwidth's time constant
         self._jump_lambda = (vals["state_estimator"] and vals["est_jump"]
                              and vals["est_jump_lambda"] > 1.0 and opt.estimator == "IE"
-                             and opt.use_observer)
+                             and opt.use_observer
+                             and (gains["lambda2"] * vals["est_jump_lambda"] * vals["est_delay1"]
+                                  <= JUMP_LAMBDA_LATENCY))
         fast = {"lambda2": gains["lambda2"] * vals["est_jump_lambda"]} if self._jump_lambda else None
         try:   # what determines the chain: the kind, every parameter, the known model
             key = (kind, tuple(sorted(self.vals.items())), self.p)

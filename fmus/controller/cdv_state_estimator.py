@@ -290,9 +290,12 @@ def _model_f(acc, tau_s, d2, d4, d6, r2, r4, r6):
     return f
 
 
-#: jump detection runs only on an axis whose position noise level is at least this (m or rad):
-#: below it the gains pass the measurement through already (the noise-free case, where the
-#: innovations are the model's one-step error and not noise)
+#: jump detection runs only on an axis whose MEASURED position noise level (the monitor's, or
+#: the design value without `adaptive`; not raised to the latency floor) is at least this (m or
+#: rad): below it the gains pass the measurement through already (the noise-free case, where
+#: the innovations are the model's one-step error and not noise). A declared latency floors the
+#: gains' level, not this one: behind a late but exact sensor the fast observer of D10 (six
+#: times the vehicle observer's bandwidth) made Case 2 diverge at a 2 ms latency.
 JUMP_MIN_SIGMA = 1.0e-6
 #: jump detection: time constant of the baseline mean of the normalised innovations (what a
 #: bias or a slow model error leaves in them), s
@@ -444,6 +447,7 @@ class StateEstimator:
             for j in JUMP_AXES:
                 vp = self.latency_floor(j, key[0])[0]
                 self._jump_sigma[j] = math.sqrt(vp) if vp > self.sigma_pos ** 2 else self.sigma_pos
+                self._jump_noise[j] = self.sigma_pos
         return K
 
     def reset(self, x0: Sequence[float]) -> None:
@@ -494,6 +498,7 @@ class StateEstimator:
         self.jump_base = [0.0, 0.0, 0.0]   # the baseline mean (a bias, a slow model error)
         self.jump = [0.0, 0.0, 0.0]
         self._jump_sigma = [0.0, 0.0, 0.0]
+        self._jump_noise = [0.0, 0.0, 0.0]   # the measured part of it (no latency floor)
         self._K_fast: Optional[list] = None
 
     def noise_sigma(self) -> list:
@@ -771,7 +776,7 @@ class StateEstimator:
             hit = False
             # (a position held between samples is left alone: a 100 Hz suite's fast gains of
             # the 10 ms period made Case 2 diverge)
-            if (sig >= JUMP_MIN_SIGMA and (fresh is None or fresh[ip])
+            if (self._jump_noise[j] >= JUMP_MIN_SIGMA and (fresh is None or fresh[ip])
                     and self.hold[ip] < 0.25):
                 nu = (sc[ip] * y[ip] - (xp[ip] - lag[ip])) / sig
                 g = 1.0 if g1 > 1.0 else g1
@@ -816,6 +821,8 @@ class StateEstimator:
             out.append(interpolated_gain(tab, vp, vv))
             if boost == 1.0:
                 self._jump_sigma[j] = math.sqrt(vp)
+                if j in JUMP_AXES:
+                    self._jump_noise[j] = math.sqrt(self._counted(j, dt, 0, 1.0, floor=False))
         return out
 
     def counted_variances(self, j: int, dt: float, boost: float = 1.0) -> tuple:
@@ -837,8 +844,10 @@ class StateEstimator:
         """Channel ch's sample period in steps, N = 1 / (1 - hold fraction)."""
         return 1.0 / max(1e-3, 1.0 - self.hold[ch])
 
-    def _counted(self, j: int, dt: float, which: int, boost: float = 1.0) -> float:
-        """counted_variances' position (which = 0) or rate (1) variance of axis j."""
+    def _counted(self, j: int, dt: float, which: int, boost: float = 1.0,
+                 floor: bool = True) -> float:
+        """counted_variances' position (which = 0) or rate (1) variance of axis j; floor=False:
+        without the latency floor (the measured part)."""
         ch = 2 * j + which
         N, No = self._period(ch), self._period(2 * j + 1 - which)
         f = (N if N < No else No) / N      # N_f / N_c
@@ -848,9 +857,9 @@ class StateEstimator:
         if q < math.inf and q * q > v:
             v = q * q
         v = c * c * v / (f * f)
-        if self._has_delay and dt > 0.0:
-            floor = self.latency_floor(j, dt, boost)[which]
-            v = floor if floor > v else v
+        if floor and self._has_delay and dt > 0.0:
+            low = self.latency_floor(j, dt, boost)[which]
+            v = low if low > v else v
         return v
 
     def latency_floor(self, j: int, dt: float, boost: float = 1.0) -> tuple:
