@@ -603,3 +603,48 @@ def test_jump_boost_falls_behind_noisier_sensors(monkeypatch):
     monkeypatch.setattr(se.StateEstimator, "jump_boost", lambda self: self.jump_q)
     st, err = _case2_noise_scaled(10.0)
     assert st != "ok" or err > 0.5     # the fall of the boost does the work
+
+
+def _station_keeping(steps, seed=1):
+    """I-BTSMC holding x1d = 0 (an external reference at rest) from x = 0 behind the row-2
+    noise, the plant under Case 1's disturbances (d2 = sin(t/2) + 1: a current): the controller
+    and the true state after `steps` steps of 1 ms."""
+    import random
+    p = pm.PlantParams()
+    c = cc.make_controller("IBTSMC", "tuned", 0)
+    x = [0.0] * 6
+    c.reset(0.0, x)
+    rng = random.Random(seed)
+    sig = (1e-3, 1e-2, 1e-3, 1e-2, 1e-3, 1e-2)
+    for k in range(steps):
+        y = [a + s * rng.gauss(0.0, 1.0) for a, s in zip(x, sig)]
+        out = c.output(k * H, y, ref=(0.0, 0.0, 0.0))
+        c.advance(k * H, H)
+        x = pm.advance(k * H, x, out["tau_s_used"], H, p, 1)
+    return c, x
+
+
+def test_the_radius_scale_waits_for_the_vehicle_to_travel(monkeypatch):
+    """est_radius adapts only while the reference moves (RADIUS_MIN_SPEED): standing still, a
+    radius error and a disturbance are confounded, and the ungated gradient took rho from 1
+    to 0.76 within 1 s of station keeping behind noise against a current (then the loop
+    diverged: 348 m over [10, 20] s; gated 0.128 cm, `docs/robustness.md`)."""
+    c, x = _station_keeping(1000)
+    assert c.rho == 1.0 and abs(x[0]) < 0.01
+    monkeypatch.setattr(cc, "RADIUS_MIN_SPEED", 0.0)
+    c, x = _station_keeping(1000)
+    assert c.rho < 0.9                      # the gate does the work
+
+
+@pytest.mark.parametrize("scenario, bound", [("station_keeping_sensors", 0.01),
+                                             ("point_to_point_sensors", 0.01)])
+def test_station_keeping_and_point_to_point_behind_noise(scenario, bound):
+    """The bundled scenarios beyond the paper's cases: the default I-BTSMC holds x1d = 0, and
+    moves 2 m and stops, against Case 1's disturbances behind the row-2 noise (before the
+    radius scale waited for the vehicle to travel, both diverged: 348 m and 417 m over their
+    20 s windows). Run to 8 s (the move is over at 6 s), the window the run's second half."""
+    from cdvsim.master import run_cmd
+    prep = run_cmd.prepare(scenario, None, None, None)
+    res = run_cmd.execute(run_cmd.shorten(prep, 8.0), "monolithic")
+    summ = run_cmd.summary(prep, res, "monolithic")
+    assert res.status == "ok" and summ["errors"]["x1_true"]["max_abs"] < bound

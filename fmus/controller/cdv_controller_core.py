@@ -310,6 +310,12 @@ JUMP_LAMBDA_WEIGHT = 0.05
 #: channel late and declared: 1 ms (0.6, the realistic suite) it helps; 2 ms (1.2) it raised
 #: the RMS torque from 58 to 100 N.m; 3 and 4 ms (1.8, 2.4) diverged (1.47, 1.49 cm without)
 JUMP_LAMBDA_LATENCY = 1.0
+#: est_radius adapts the angle scale only while the reference moves at least this fast (m/s):
+#: a radius error shows as a cable-deformation error that grows with the travel, a disturbance
+#: does not; while the vehicle stands the two are confounded, and the gradient drove rho to
+#: whatever explained the disturbance (station keeping at x1d = 0 behind the row-2 noise under
+#: Case 1's disturbances: rho 1 -> 0.76 in 1 s, then the loop diverged, 348 m; 0.128 cm gated)
+RADIUS_MIN_SPEED = 0.1
 
 
 def actuator_scaled(vals: dict, kind: str) -> dict:
@@ -516,6 +522,7 @@ class Controller:
         self._y = None          # the last raw measurement (the estimator's noise monitor)
         self._last = None
         self._again = None      # ((t, x, ref), chain state x, x1d..) of the last output()
+        self._ref_rate = 0.0    # x1d' of the last output() (est_radius adapts while it moves)
         # the outputs taken from the chain's compiled results, by position
         off, n = self.core._off, self.core.n
         if self.true_chain:   # z4, z5, d4_hat, IE4 are not chain values here
@@ -599,6 +606,7 @@ class Controller:
             self.core.aux["d4_hat"] = self.mon["d4_hat"]
         res = self.core.output(t, x, ref, tau_meas=tau_s, uncertainty=unc, rate_weight=wts)
         self._again = (key, x, ref_d)
+        self._ref_rate = ref_d[1]
         return self._outputs(res, x, ref_d, t)
 
     def _outputs(self, res, x, ref_d, t) -> dict:
@@ -716,7 +724,7 @@ class Controller:
                 r = self.rho
                 self.est.scale = [1.0, 1.0, r, r, r, r]
             self.est.predict(self._est_post, self._tau_used, dt, y=self._y)
-            if self._radius:
+            if self._radius and abs(self._ref_rate) >= RADIUS_MIN_SPEED:
                 self._adapt_radius(dt)
         if self.true_chain:   # monitoring observer (40) of d4: exact for held inputs
             x = self._last[1]
