@@ -273,7 +273,7 @@ def test_controller_state_with_the_fast_observer():
         for k in range(k0, k0 + n):
             t = k * H
             y = [a + 1e-4 * rng.gauss(0.0, 1.0) for a in x]
-            if k == 300:
+            if k == 600:   # (Case 2's reference moves at 0.12 m/s: the fast observer may act)
                 c.est.jump[0] = 1.0          # a detection (the weight the detector sets)
             u = c.output(t, y)["u"]
             out.append((u, c.core.fast))
@@ -285,17 +285,17 @@ def test_controller_state_with_the_fast_observer():
     x0 = [0.0] * 6
     c.reset(0.0, x0)
     rng = random.Random(5)
-    first, x = loop(c, x0, 0, 400, rng)
+    first, x = loop(c, x0, 0, 700, rng)
     assert first[-1][1]                          # the fast observer is on
     data = pickle.loads(pickle.dumps(capture(c), protocol=4))
     rng_state = rng.getstate()
-    ahead, _ = loop(c, x, 400, 800, rng)
+    ahead, _ = loop(c, x, 700, 800, rng)
     assert ahead[0][1] and not ahead[-1][1]      # ... and switched back off
     rng.setstate(rng_state)
     restore(c, data)
-    again, _ = loop(c, x, 400, 800, rng)
+    again, _ = loop(c, x, 700, 800, rng)
     assert again == ahead
     fresh = cc.make_controller("IBTSMC", "tuned", 2)
     restore(fresh, data)
     rng.setstate(rng_state)
-    assert loop(fresh, x, 400, 800, rng)[0] == ahead
+    assert loop(fresh, x, 700, 800, rng)[0] == ahead

@@ -616,22 +616,25 @@ def _station_keeping(steps, seed=1):
     c.reset(0.0, x)
     rng = random.Random(seed)
     sig = (1e-3, 1e-2, 1e-3, 1e-2, 1e-3, 1e-2)
+    c.fast_seen = c.jump_seen = False    # D10: the fast observer on / a detection, at any step
     for k in range(steps):
         y = [a + s * rng.gauss(0.0, 1.0) for a, s in zip(x, sig)]
         out = c.output(k * H, y, ref=(0.0, 0.0, 0.0))
+        c.fast_seen = c.fast_seen or c.core.fast
+        c.jump_seen = c.jump_seen or c.est.jump[0] == 1.0
         c.advance(k * H, H)
         x = pm.advance(k * H, x, out["tau_s_used"], H, p, 1)
     return c, x
 
 
 def test_the_radius_scale_waits_for_the_vehicle_to_travel(monkeypatch):
-    """est_radius adapts only while the reference moves (RADIUS_MIN_SPEED): standing still, a
+    """est_radius adapts only while the reference moves (TRAVEL_MIN_SPEED): standing still, a
     radius error and a disturbance are confounded, and the ungated gradient took rho from 1
     to 0.76 within 1 s of station keeping behind noise against a current (then the loop
     diverged: 348 m over [10, 20] s; gated 0.128 cm, `docs/robustness.md`)."""
     c, x = _station_keeping(1000)
     assert c.rho == 1.0 and abs(x[0]) < 0.01
-    monkeypatch.setattr(cc, "RADIUS_MIN_SPEED", 0.0)
+    monkeypatch.setattr(cc, "TRAVEL_MIN_SPEED", 0.0)
     c, x = _station_keeping(1000)
     assert c.rho < 0.9                      # the gate does the work
 
@@ -648,3 +651,16 @@ def test_station_keeping_and_point_to_point_behind_noise(scenario, bound):
     res = run_cmd.execute(run_cmd.shorten(prep, 8.0), "monolithic")
     summ = run_cmd.summary(prep, res, "monolithic")
     assert res.status == "ok" and summ["errors"]["x1_true"]["max_abs"] < bound
+
+
+def test_the_fast_observer_waits_for_the_vehicle_to_travel(monkeypatch):
+    """D10's fast observer acts only while the reference moves (TRAVEL_MIN_SPEED): standing
+    still, the detector answers the start's d2 (the estimate starts at 0), and the fast
+    observer's kick set off a 7.8 Hz limit cycle of the winch behind the realistic suite
+    (station keeping: 365 N.m RMS in 7 of 9 sensor seeds; 12.5-13.5 N.m in 8 of 9 with the
+    gate, docs/robustness.md). The detection itself (the filter's fast gains) still runs."""
+    c, _ = _station_keeping(300)
+    assert c.jump_seen and not c.fast_seen
+    monkeypatch.setattr(cc, "TRAVEL_MIN_SPEED", 0.0)
+    c, _ = _station_keeping(300)
+    assert c.jump_seen and c.fast_seen          # the gate does the work

@@ -310,12 +310,18 @@ JUMP_LAMBDA_WEIGHT = 0.05
 #: channel late and declared: 1 ms (0.6, the realistic suite) it helps; 2 ms (1.2) it raised
 #: the RMS torque from 58 to 100 N.m; 3 and 4 ms (1.8, 2.4) diverged (1.47, 1.49 cm without)
 JUMP_LAMBDA_LATENCY = 1.0
-#: est_radius adapts the angle scale only while the reference moves at least this fast (m/s):
-#: a radius error shows as a cable-deformation error that grows with the travel, a disturbance
-#: does not; while the vehicle stands the two are confounded, and the gradient drove rho to
-#: whatever explained the disturbance (station keeping at x1d = 0 behind the row-2 noise under
-#: Case 1's disturbances: rho 1 -> 0.76 in 1 s, then the loop diverged, 348 m; 0.128 cm gated)
-RADIUS_MIN_SPEED = 0.1
+#: the reference's speed (m/s) from which the vehicle travels: below it est_radius does not
+#: adapt and D10's fast observer does not act.
+#: est_radius: a radius error shows as a cable-deformation error that grows with the travel,
+#: a disturbance does not; while the vehicle stands the two are confounded, and the gradient
+#: drove rho to whatever explained the disturbance (station keeping at x1d = 0 behind the row-2
+#: noise under Case 1's disturbances: rho 1 -> 0.76 in 1 s, then the loop diverged, 348 m;
+#: 0.128 cm gated).
+#: The fast observer answers a disturbance step during travel (Case 2's switch); standing
+#: still its kick at the start (the detector answering the start's d2) set off a 7.8 Hz limit
+#: cycle of the winch behind the realistic suite (station keeping: 365 N.m RMS in 7 of 9 sensor
+#: seeds; gated 12.5-13.5 N.m in 8 of 9)
+TRAVEL_MIN_SPEED = 0.1
 
 
 def actuator_scaled(vals: dict, kind: str) -> dict:
@@ -599,7 +605,8 @@ class Controller:
         if self._jump_lambda:      # D10: the fast observer while the filter's fast gains act
             est = self.est
             self.core.set_fast(est.jump[0] > JUMP_LAMBDA_WEIGHT
-                               and est.jump_boost() >= 0.5 * est.jump_q, x)
+                               and est.jump_boost() >= 0.5 * est.jump_q
+                               and abs(ref_d[1]) >= TRAVEL_MIN_SPEED, x)
         if self.est is not None and self.vals["estimator_do"]:
             self._inject_dhat(x, dh)
         if self.true_chain:   # the monitor's estimate enters the flow of the derivatives
@@ -724,7 +731,7 @@ class Controller:
                 r = self.rho
                 self.est.scale = [1.0, 1.0, r, r, r, r]
             self.est.predict(self._est_post, self._tau_used, dt, y=self._y)
-            if self._radius and abs(self._ref_rate) >= RADIUS_MIN_SPEED:
+            if self._radius and abs(self._ref_rate) >= TRAVEL_MIN_SPEED:
                 self._adapt_radius(dt)
         if self.true_chain:   # monitoring observer (40) of d4: exact for held inputs
             x = self._last[1]
