@@ -333,25 +333,17 @@ LATENCY_MARGIN = 4.0
 #: the longest sensor latency accepted, s (a channel this late carries a bandwidth <= 0.025 1/s)
 MAX_DELAY = 10.0
 
-_PREDICTIONS: dict = {}            # id(p) -> (p, function): the lookup of every step
-_PREDICTIONS_BY_VALUE: dict = {}   # p -> function
+_PREDICTIONS: dict = {}   # p (a frozen dataclass: equal parameters, one entry) -> function
 
 
 def prediction_function(p: plant.PlantParams):
     """One RK4 step of the prediction (`_model_f` through cdv_plant_model.rk4_stages) for the
     known model p, compiled to straight-line code (cdv_plant_model.compile_rk4; the same
     operations as on floats): fn((x1..x6, tau_s, d2, d4, d6, d2', d4', d6', s0, sm, s1, h))
-    -> x after the step. Where p cannot be traced (a branch on the state), rk4_stages on floats."""
-    entry = _PREDICTIONS.get(id(p))
-    if entry is not None and entry[0] is p:
-        return entry[1]
-    # another instance of equal parameters (a frozen dataclass: equal fields, equal hash),
-    # e.g. the next run of a sweep in this process: its function, not a new trace
-    fn = _PREDICTIONS_BY_VALUE.get(p)
+    -> x after the step. Where p cannot be traced (a branch on the state), rk4_stages on floats.
+    Kept per process and parameter values (the next run of a sweep reuses it)."""
+    fn = _PREDICTIONS.get(p)
     if fn is not None:
-        if len(_PREDICTIONS) > 16:
-            _PREDICTIONS.clear()
-        _PREDICTIONS[id(p)] = (p, fn)
         return fn
     try:
         def traced(v):
@@ -365,10 +357,7 @@ def prediction_function(p: plant.PlantParams):
             return plant.rk4_stages(_model_f(acc, *v[6:13]), v[:6], v[16], v[13], v[14], v[15])
     if len(_PREDICTIONS) > 16:
         _PREDICTIONS.clear()
-    _PREDICTIONS[id(p)] = (p, fn)   # p held: its id is not reused while the entry lives
-    if len(_PREDICTIONS_BY_VALUE) > 16:
-        _PREDICTIONS_BY_VALUE.clear()
-    _PREDICTIONS_BY_VALUE[p] = fn
+    _PREDICTIONS[p] = fn
     return fn
 
 
@@ -409,6 +398,7 @@ class StateEstimator:
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"parameter {name} = {v} must be finite and > 0")
         self.p = params
+        self._predict = prediction_function(params)   # looked up once, not per step
         self.sigma_pos = float(sigma_pos)
         self.sigma_rate = float(sigma_rate)
         self.q_acc = float(q_acc)
@@ -572,7 +562,7 @@ class StateEstimator:
             m = plant.substeps(dt, self.h_internal)
             steps = self._pred_steps = (dt, m, dt / m)
         _, m, h = steps
-        fn = prediction_function(self.p)
+        fn = self._predict
         if m == 1:   # (s0 = 0 * h, s0 + 0.5 h, s0 + h: the same floats)
             x = list(fn((*x_post, tau_s, d2, d4, d6, r2, r4, r6, 0.0, 0.5 * h, h, h)))
         else:
