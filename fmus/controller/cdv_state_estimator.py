@@ -330,6 +330,23 @@ JUMP_AXES = (0,)
 
 #: latency: the estimate's bandwidth from a channel of latency D at most 1 / (this * D)
 LATENCY_MARGIN = 4.0
+#: latency identification (`_identify_delay`): the longest latency identified (s), the
+#: window of its running means (s), the axis whose rate it reads (the winch's: the torque
+#: moves it at once; the vehicle's rate follows the cables smoothly and a lagging
+#: disturbance estimate mimics a latency there), and the tests of a candidate lag: a ratio to
+#: the current lag's mean square, a distinct minimum against its neighbours, the excitation
+#: in noise variances per window sample (the noise at least ID_SIGMA_MIN, rad/s: below it
+#: a difference of increments is round-off), held for ID_CONFIRM s
+ID_MAX = 0.012
+ID_WINDOW = 0.2
+ID_AXIS = 2
+ID_RATIO = 0.25
+ID_SHARP = 0.9
+ID_DISTINCT = 0.5
+ID_SNR = 16.0
+ID_SIGMA_MIN = 1.0e-6
+ID_CONFIRM = 0.02
+ID_BLEND = 0.2
 #: the longest sensor latency accepted, s (a channel this late carries a bandwidth <= 0.025 1/s)
 MAX_DELAY = 10.0
 
@@ -376,7 +393,8 @@ class StateEstimator:
                  q_acc: float, q_dist: Sequence[float], order: int = 1,
                  h_internal: float = 1e-3, adaptive: bool = False, window: float = 0.1,
                  delays: Sequence[float] = (0.0,) * 6, jump_q: float = 1.0,
-                 jump_level: float = 5.0, jump_window: float = 0.02, jump_hold: float = 0.2):
+                 jump_level: float = 5.0, jump_window: float = 0.02, jump_hold: float = 0.2,
+                 identify_delay: bool = False):
         for name, v in (("sigma_pos", sigma_pos), ("sigma_rate", sigma_rate),
                         ("window", window)):
             if not (math.isfinite(v) and v > 0.0):
@@ -411,6 +429,8 @@ class StateEstimator:
         self.delays = tuple(float(v) for v in delays)
         self._has_delay = any(self.delays)
         self._lag_steps: tuple = ()   # n_c = round(delay_c / dt), set at the first prediction
+        self.declared = tuple(v > 0.0 for v in self.delays)
+        self.identify_delay = bool(identify_delay)
         self.jump_q = float(jump_q)   # 1: no jump detection
         self.jump_level = float(jump_level)
         self.jump_window = float(jump_window)
@@ -490,6 +510,23 @@ class StateEstimator:
         self._jump_sigma = [0.0, 0.0, 0.0]
         self._jump_noise = [0.0, 0.0, 0.0]   # the measured part of it (no latency floor)
         self._K_fast: Optional[list] = None
+        # latency identification (see _identify_delay, plain data): the winch rate's last
+        # measurement and measured increment, the model's last increment, the changes of the
+        # model's increment (newest first), the running mean squares S_n, the identified lag
+        # (steps), the time since the start or the last change, the candidate and how long
+        # it has held
+        self._id_on = self.identify_delay and not any(self.declared)
+        self._id_incs: list = []   # (posterior, prior) of the last steps (newest first)
+        self.lag_weight = 1.0      # the identified latency's weight (ramps to 1)
+        self._id_y: Optional[float] = None
+        self._id_dy: Optional[float] = None
+        self._id_inc: Optional[float] = None
+        self._id_dh: list = []
+        self._id_S: list = []
+        self.delay_steps = 0
+        self._id_t = 0.0
+        self._id_b = -1
+        self._id_ok = 0.0
 
     def noise_sigma(self) -> list:
         """The measured noise level (standard deviation per sample) of the measured x1..x6, in
@@ -586,6 +623,8 @@ class StateEstimator:
                 self.hold = [h + g * ((0.0 if f else 1.0) - h) for h, f in zip(self.hold, fresh)]
                 self._find_resolution(y, last)
             self._y_last = y
+        if self._id_on and y is not None:
+            self._identify_delay(y, x_post, x, dt, fresh)
         m_now = None
         if self._has_delay:
             m_now = self._shift_increments(x_post, x, dt)
@@ -614,6 +653,121 @@ class StateEstimator:
             boost = self.jump_boost()
             self._K_fast = (self.adaptive_gains(dt, boost, JUMP_AXES) if self.adaptive
                             else self.gains(dt, boost))
+
+    def _identify_delay(self, y, x_post, x_prior, dt, fresh) -> None:
+        """Latency identification (lever est_delay_id): a measurement n steps late changes
+        by the model's increment of n steps before, not by this step's. On the winch rate
+        (the torque moves it at once, g tau_s per step), for each candidate lag n = 0..N
+        (N = ID_MAX / dt) the running mean square over ID_WINDOW of
+
+            r_n = (the change of the measured increment) - (the change of the model's
+                  increment n steps before)
+
+        (differences of increments: a smooth model error, which an older increment's trend
+        can mimic, drops out; white noise adds the same 6 sigma^2 to every S_n). The lag
+        moves to the best candidate b when, for ID_CONFIRM s in a row, S_b is a distinct
+        minimum (below ID_SHARP times the smaller and ID_DISTINCT times the larger of its
+        neighbours: a flat run of S_n, as one outlier leaves it, is no evidence of a lag),
+        below ID_RATIO times the current lag's S, and the two differ by more than ID_SNR
+        noise variances per window sample (excitation above the noise; at least
+        ID_SIGMA_MIN). Every channel without a declared latency then counts as that late
+        (`delays`; a sensor suite's latency is its channels'): the comparison with the
+        estimate of then and the gains' latency floor as for a declared one."""
+        iv = AXES[ID_AXIS][1]
+        N = int(ID_MAX / dt + 0.5)
+        inc = x_prior[iv] - x_post[iv]
+        incp = self._id_inc
+        self._id_inc = inc
+        D = self._id_dh
+        if len(D) != N + 1:   # the first step (the increment before it taken as 0: the
+            if N < 1:          # start's torque step is the best excitation), another dt
+                self._id_on = False
+                return
+            self._id_dh = [inc - (0.0 if incp is None else incp)] + [0.0] * N
+            self._id_incs = [(x_post, x_prior)]
+            self._id_S = [0.0] * (N + 1)
+            self._id_t = 0.0
+            self._id_y = self.scale[iv] * y[iv]
+            self._id_dy = None
+            return
+        incs = self._id_incs
+        incs.insert(0, (x_post, x_prior))   # (the increments made at a switch only)
+        if len(incs) > N + 1:
+            incs.pop()
+        if fresh is not None and not fresh[iv]:   # a held sample: the chain starts again
+            self._id_y = self._id_dy = None
+            D.insert(0, inc - incp)
+            D.pop()
+            return
+        yv = self.scale[iv] * y[iv]
+        yp, dyp = self._id_y, self._id_dy
+        self._id_y = yv
+        dy = self._id_dy = None if yp is None else yv - yp
+        if dy is None or dyp is None:
+            D.insert(0, inc - incp)
+            D.pop()
+            return
+        S = self._id_S
+        # r_n against D[n] = the change of the model's increment n steps before the last
+        ddy = dy - dyp
+        g = dt / ID_WINDOW
+        g = 1.0 if g > 1.0 else g
+        S = self._id_S = [a + g * ((ddy - h) * (ddy - h) - a) for a, h in zip(S, D)]
+        D.insert(0, inc - incp)
+        D.pop()
+        self._id_t += dt
+        if self._id_t < ID_WINDOW:
+            return
+        m = min(S)
+        b = S.index(m)
+        n = self.delay_steps
+        ok = False
+        if b != n and m < ID_RATIO * S[n]:
+            lo = S[b - 1] if b > 0 else math.inf
+            hi = S[b + 1] if b < N else math.inf
+            if lo > hi:
+                lo, hi = hi, lo
+            v = self.ms[iv] / 6.0 * self.scale[iv] ** 2
+            v = v if v > ID_SIGMA_MIN * ID_SIGMA_MIN else ID_SIGMA_MIN * ID_SIGMA_MIN
+            ok = m < ID_SHARP * lo and m < ID_DISTINCT * hi and S[n] - m > ID_SNR * v * g
+        if not ok:
+            self._id_b, self._id_ok = -1, 0.0
+            return
+        if self._id_b != b:
+            self._id_b, self._id_ok = b, 0.0
+        self._id_ok += dt
+        if self._id_ok < ID_CONFIRM:
+            return
+        self.delay_steps = b
+        self._id_t, self._id_b, self._id_ok = 0.0, -1, 0.0
+        self._set_lag(b, dt)
+
+    def _set_lag(self, n: int, dt: float) -> None:
+        """Every channel n steps late from now (an identified latency): the ring of
+        `_shift_increments` laid out from the model's increments of the last steps (as if
+        the latency had been declared from the start: the comparison with the estimate of
+        then, the noise monitor's increments), the latency's weight in the comparison
+        ramping from 0 to 1 over ID_BLEND (at once, the estimate would jump by the motion over
+        the latency, a kick of the chain's virtual commands)."""
+        self.delays = (n * dt,) * 6
+        self._has_delay = n > 0
+        self._lag_steps = (n,) * 6
+        self._lag_dt = dt
+        R = n + 2
+        # the n increments before this step's, oldest first (this step's comes with the
+        # prediction's _shift_increments)
+        past = self._id_incs[1:n + 1][::-1]
+        pre = [None] * R
+        acc = [0.0] * 6
+        pre[0] = list(acc)
+        for j, (xa, xb) in enumerate(past, 1):
+            acc = [a + (q - p) for a, p, q in zip(acc, xa, xb)]
+            pre[j % R] = acc
+        self._pre = pre
+        self._n_inc = len(past)
+        self.lag_weight = 0.0
+        if n == 0:
+            self.lag = [0.0] * 6
 
     def _find_resolution(self, y, last) -> None:
         """The channels' resolutions (a converter's quantum q, measurement units). A quantized
@@ -682,6 +836,9 @@ class StateEstimator:
         cur = pre[k % R] = [p + (b - a) for p, a, b in zip(last, x_post, x_prior)]
         self._n_inc = k
         self.lag = [cur[c] - pre[(k - n[c]) % R][c] if n[c] < k else cur[c] for c in range(6)]
+        if self.lag_weight < 1.0:   # an identified latency, ramping in (see _set_lag)
+            w = self.lag_weight = min(1.0, self.lag_weight + dt / ID_BLEND)
+            self.lag = [w * v for v in self.lag]
         out = []
         for c in range(6):
             j = k - n[c]   # the increment number j = P_j - P_(j-1), 0 before the record
