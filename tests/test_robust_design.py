@@ -319,6 +319,75 @@ def test_estimator_compensates_declared_sensor_latency():
     assert np.all(told[1:4] < 0.05 * not_told[1:4])
 
 
+def _identification_run(lag: int, noise: float, t_end: float, declared=(0.0,) * 6, seed=1):
+    """The plant under a torque with steps (30 N.m at 7 rad/s plus a 20 N.m square wave), every
+    channel `lag` steps late and `noise` times the row-2 noise, the tuned estimator with latency
+    identification (est_delay_id) and the latencies `declared`; returns the estimator at
+    t_end and the time its identified lag last changed (None: never)."""
+    v = cc.preset_values("IBTSMC", "tuned")
+    p = pm.PlantParams()
+    est = se.StateEstimator(p, v["est_sigma_pos"], v["est_sigma_rate"], v["est_q_acc"],
+                            (v["est_q2"], v["est_q4"], v["est_q6"]), adaptive=True,
+                            window=v["est_noise_window"], delays=declared, identify_delay=True)
+    rng = np.random.default_rng(seed)
+    sig = noise * np.array(rh.ISSUE_SIGMA)
+    x = [0.0, 0.5, 0.0, 0.5, 0.0, 0.5]
+    hist = [list(x)]
+    est.reset(x)
+    changed, last = None, 0
+    for k in range(int(round(t_end / H))):
+        t = k * H
+        y = list(np.asarray(hist[max(0, len(hist) - 1 - lag)]) + sig * rng.standard_normal(6))
+        post = est.correct(y)
+        tau = 2.0 + 30.0 * math.sin(7.0 * t) + 20.0 * math.copysign(1.0, math.sin(23.0 * t))
+        est.predict(post, tau, H, y=y)
+        if est.delay_steps != last:
+            changed, last = t, est.delay_steps
+        x = pm.advance(t, x, tau, H, p, 1)
+        hist.append(list(x))
+    return est, changed
+
+
+@pytest.mark.parametrize("lag,noise", [(3, 0.0), (5, 0.0), (5, 0.1), (12, 0.0)])
+def test_an_undeclared_latency_is_identified(lag, noise):
+    """est_delay_id: every channel `lag` ms late, not declared: the winch rate's increments
+    name the lag within 0.3 s (measured: 0.22-0.23 s, exact and behind a tenth of the row-2
+    noise) and every channel then counts as that late, as if declared."""
+    est, changed = _identification_run(lag, noise, 0.6)
+    assert est.delay_steps == lag and changed is not None and changed < 0.3
+    assert est.delays == (lag * H,) * 6
+
+
+@pytest.mark.parametrize("noise", [0.0, 1.0])
+def test_no_latency_is_found_where_there_is_none(noise):
+    """Timely channels, exact or behind the row-2 noise: the lag stays 0 (no delay declared,
+    the estimator as without identification)."""
+    est, changed = _identification_run(0, noise, 3.0)
+    assert est.delay_steps == 0 and changed is None and est.delays == (0.0,) * 6
+
+
+def test_a_declared_latency_turns_the_identification_off():
+    """A user who declares any channel's latency knows the sensors: nothing is identified
+    (the channels 5 ms late, 1 ms declared on x1 only, stay as declared)."""
+    declared = (1e-3, 0.0, 0.0, 0.0, 0.0, 0.0)
+    est, changed = _identification_run(5, 0.0, 0.6, declared=declared)
+    assert changed is None and est.delays == declared
+
+
+def test_case2_survives_the_switch_behind_late_sensors_that_are_not_declared():
+    """Case 2 behind exact sensors 2 ms late, the latency not declared: the loop diverged at
+    the switch at 15 s (150 m over [10, 20] s; docs/robustness.md, latency) until the
+    controller identified the latency itself (est_delay_id; 1.12 cm). Run to 17 s."""
+    from cdvsim.master import run_cmd
+    sets = []
+    for i in range(1, 7):
+        sets += [f"sensors.sigma{i}=0", f"sensors.delay{i}=0.002"]
+    prep = run_cmd.prepare("case2_sensors", None, None, sets)
+    res = run_cmd.execute(run_cmd.shorten(prep, 17.0), "monolithic")
+    summ = run_cmd.summary(prep, res, "monolithic")
+    assert res.status == "ok" and summ["errors"]["x1_true"]["max_abs"] < 0.02
+
+
 def test_latency_floor_limits_the_bandwidth_of_a_delayed_channel():
     """A channel D old gets no gain of a bandwidth above 1 / (LATENCY_MARGIN D): the variance
     floor (0 without latency) against the bandwidth rule of latency_floor."""
