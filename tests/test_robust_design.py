@@ -355,7 +355,7 @@ def test_an_undeclared_latency_is_identified(lag, noise):
     noise) and every channel then counts as that late, as if declared."""
     est, changed = _identification_run(lag, noise, 0.6)
     assert est.delay_steps == lag and changed is not None and changed < 0.3
-    assert est.delays == (lag * H,) * 6
+    assert est.delays == (lag * H,) * 6 and est.identifying   # (settles ID_SETTLE s later)
 
 
 @pytest.mark.parametrize("noise", [0.0, 1.0])
@@ -364,6 +364,8 @@ def test_no_latency_is_found_where_there_is_none(noise):
     the estimator as without identification)."""
     est, changed = _identification_run(0, noise, 3.0)
     assert est.delay_steps == 0 and changed is None and est.delays == (0.0,) * 6
+    if noise == 0.0:   # settled: the identification has ended (measured at 1.2 s)
+        assert not est.identifying
 
 
 def test_a_declared_latency_turns_the_identification_off():

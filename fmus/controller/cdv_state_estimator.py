@@ -347,6 +347,9 @@ ID_SNR = 16.0
 ID_SIGMA_MIN = 1.0e-6
 ID_CONFIRM = 0.02
 ID_BLEND = 0.2
+#: the identification ends once the current lag has been clearly the best (the same tests
+#: against the runner-up) for this long in all (s)
+ID_SETTLE = 1.0
 #: the longest sensor latency accepted, s (a channel this late carries a bandwidth <= 0.025 1/s)
 MAX_DELAY = 10.0
 
@@ -527,6 +530,13 @@ class StateEstimator:
         self._id_t = 0.0
         self._id_b = -1
         self._id_ok = 0.0
+        self._id_settle = 0.0
+
+    @property
+    def identifying(self) -> bool:
+        """Whether the latency identification still runs (est_delay_id, no latency declared,
+        not yet settled: see `_identify_delay`)."""
+        return self._id_on
 
     def noise_sigma(self) -> list:
         """The measured noise level (standard deviation per sample) of the measured x1..x6, in
@@ -672,7 +682,10 @@ class StateEstimator:
         noise variances per window sample (excitation above the noise; at least
         ID_SIGMA_MIN). Every channel without a declared latency then counts as that late
         (`delays`; a sensor suite's latency is its channels'): the comparison with the
-        estimate of then and the gains' latency floor as for a declared one."""
+        estimate of then and the gains' latency floor as for a declared one (`_set_lag`).
+        Once the current lag has passed the same tests against the runner-up for ID_SETTLE
+        s in all, the identification ends (a sensor's latency does not change; timely
+        sensors: at about 1.2 s in Cases 1 and 2, exact or behind the row-2 noise)."""
         iv = AXES[ID_AXIS][1]
         N = int(ID_MAX / dt + 0.5)
         inc = x_prior[iv] - x_post[iv]
@@ -722,14 +735,20 @@ class StateEstimator:
         b = S.index(m)
         n = self.delay_steps
         ok = False
-        if b != n and m < ID_RATIO * S[n]:
+        v = self.ms[iv] / 6.0 * self.scale[iv] ** 2
+        v = ID_SNR * g * (v if v > ID_SIGMA_MIN * ID_SIGMA_MIN else ID_SIGMA_MIN * ID_SIGMA_MIN)
+        if b == n:   # the current lag the best: settled once clearly so for ID_SETTLE s
+            r = sorted(S)[1]
+            if m < ID_RATIO * r and r - m > v:
+                self._id_settle += dt
+                if self._id_settle >= ID_SETTLE:
+                    self._id_on = False   # (a sensor's latency does not change)
+        elif m < ID_RATIO * S[n]:
             lo = S[b - 1] if b > 0 else math.inf
             hi = S[b + 1] if b < N else math.inf
             if lo > hi:
                 lo, hi = hi, lo
-            v = self.ms[iv] / 6.0 * self.scale[iv] ** 2
-            v = v if v > ID_SIGMA_MIN * ID_SIGMA_MIN else ID_SIGMA_MIN * ID_SIGMA_MIN
-            ok = m < ID_SHARP * lo and m < ID_DISTINCT * hi and S[n] - m > ID_SNR * v * g
+            ok = m < ID_SHARP * lo and m < ID_DISTINCT * hi and S[n] - m > v
         if not ok:
             self._id_b, self._id_ok = -1, 0.0
             return
@@ -739,7 +758,7 @@ class StateEstimator:
         if self._id_ok < ID_CONFIRM:
             return
         self.delay_steps = b
-        self._id_t, self._id_b, self._id_ok = 0.0, -1, 0.0
+        self._id_t, self._id_b, self._id_ok, self._id_settle = 0.0, -1, 0.0, 0.0
         self._set_lag(b, dt)
 
     def _set_lag(self, n: int, dt: float) -> None:
