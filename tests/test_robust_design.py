@@ -352,10 +352,11 @@ def _identification_run(lag: int, noise: float, t_end: float, declared=(0.0,) * 
 def test_an_undeclared_latency_is_identified(lag, noise):
     """est_delay_id: every channel `lag` ms late, not declared: the winch rate's increments
     name the lag within 0.3 s (measured: 0.22-0.23 s, exact and behind a tenth of the row-2
-    noise) and every channel then counts as that late, as if declared."""
+    noise) and the winch's channels then count as that late, as if declared (the other
+    axes' sensors may be other sensors: they stay timely)."""
     est, changed = _identification_run(lag, noise, 0.6)
     assert est.delay_steps == lag and changed is not None and changed < 0.3
-    assert est.delays == (lag * H,) * 6 and est.identifying   # (settles ID_SETTLE s later)
+    assert est.delays == (0.0,) * 4 + (lag * H,) * 2 and est.identifying   # (settles later)
 
 
 @pytest.mark.parametrize("noise", [0.0, 1.0])
@@ -388,6 +389,20 @@ def test_case2_survives_the_switch_behind_late_sensors_that_are_not_declared():
     res = run_cmd.execute(run_cmd.shorten(prep, 17.0), "monolithic")
     summ = run_cmd.summary(prep, res, "monolithic")
     assert res.status == "ok" and summ["errors"]["x1_true"]["max_abs"] < 0.02
+
+
+def test_realistic_case2_with_its_latencies_undeclared_tracks_through_the_switch():
+    """The realistic suite (encoders 1 ms, their speeds 6 ms, a 10 Hz DVL 50 ms late, the
+    hydraulic winch), its latencies NOT declared (est_delay1..6 = 0): the winch's 6 ms is
+    identified (at 14.4 s) and given to the winch's channels only. Given to every channel,
+    the 1 ms position and the DVL too, the run diverged after the switch (22 m); so it
+    tracks (4.2 cm, as without the identification). Run to 16.5 s."""
+    from cdvsim.master import run_cmd
+    prep = run_cmd.prepare("case2_realistic", None, None,
+                           [f"controller.est_delay{i}=0" for i in range(1, 7)])
+    res = run_cmd.execute(run_cmd.shorten(prep, 16.5), "monolithic")
+    summ = run_cmd.summary(prep, res, "monolithic")
+    assert res.status == "ok" and summ["errors"]["x1_true"]["max_abs"] < 0.06
 
 
 def test_latency_floor_limits_the_bandwidth_of_a_delayed_channel():

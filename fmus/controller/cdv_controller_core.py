@@ -137,7 +137,7 @@ _TUNED_COMMON = {
     # met the filter's low disturbance bandwidth (q2 = 0.01, chosen for the noise rows'
     # torque): q2 times est_jump_q = 100 while the vehicle's innovations show a step
     "est_jump": True,
-    # D11 (latency identification): a sensor's latency that the user does not declare
+    # D11 (latency identification): the winch sensors' latency, when the user declares none
     "est_delay_id": True,
     # q2 = 0.01 on the vehicle's axis (0.05 before): sensors slower than the controller
     # leave the vehicle's axis to fewer or older samples, and 0.05 made the torque noise
@@ -252,10 +252,10 @@ LEVER_DOC = {
                 "running mean of its normalised position innovation over est_jump_window, "
                 "less its baseline, above est_jump_level) and raise the vehicle axis' "
                 "disturbance intensity est_q2 by est_jump_q while one lasts (lever)",
-    "est_delay_id": "with state_estimator: identify each axis' sensor latency online (up to "
-                    "12 ms; an axis with a declared est_delay keeps it) from the measured rate's "
-                    "increments against the model's of the steps before, and treat it as "
-                    "declared (lever)",
+    "est_delay_id": "with state_estimator and no est_delay declared: identify the winch "
+                    "channels' latency online (up to 12 ms) from the measured winch rate's "
+                    "increments against the model's of the steps before, and fuse x5, x6 as "
+                    "if it were declared (lever)",
     "state_estimator": "filter the measured x1..x6 by the extended-state Kalman filter on the "
                        "known model (cdv_state_estimator) before the chain (lever; paper = false)",
 }
@@ -509,8 +509,7 @@ class Controller:
                              and opt.use_observer
                              and (gains["lambda2"] * vals["est_jump_lambda"] * vals["est_delay1"]
                                   <= JUMP_LAMBDA_LATENCY))
-        self._fast_lambda = gains["lambda2"] * vals["est_jump_lambda"]
-        fast = {"lambda2": self._fast_lambda} if self._jump_lambda else None
+        fast = {"lambda2": gains["lambda2"] * vals["est_jump_lambda"]} if self._jump_lambda else None
         try:   # what determines the chain: the kind, every parameter, the known model
             key = (kind, tuple(sorted(self.vals.items())), self.p)
             hash(key)
@@ -615,7 +614,6 @@ class Controller:
             est = self.est
             self.core.set_fast(est.jump[0] > JUMP_LAMBDA_WEIGHT
                                and est.jump_boost() >= 0.5 * est.jump_q
-                               and self._fast_lambda * est.delays[0] <= JUMP_LAMBDA_LATENCY
                                and abs(ref_d[1]) >= TRAVEL_MIN_SPEED, x)
         if self.est is not None and self.vals["estimator_do"]:
             self._inject_dhat(x, dh)

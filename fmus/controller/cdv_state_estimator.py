@@ -680,9 +680,9 @@ class StateEstimator:
         neighbours: a flat run of S_n, as one outlier leaves it, is no evidence of a lag),
         below ID_RATIO times the current lag's S, and the two differ by more than ID_SNR
         noise variances per window sample (excitation above the noise; at least
-        ID_SIGMA_MIN). Every channel without a declared latency then counts as that late
-        (`delays`; a sensor suite's latency is its channels'): the comparison with the
-        estimate of then and the gains' latency floor as for a declared one (`_set_lag`).
+        ID_SIGMA_MIN). The winch's channels then count as that late (`delays`): the comparison
+        with the estimate of then and the gains' latency floor as for a declared one
+        (`_set_lag`).
         Once the current lag has passed the same tests against the runner-up for ID_SETTLE
         s in all, the identification ends (a sensor's latency does not change; timely
         sensors: at about 1.2 s in Cases 1 and 2, exact or behind the row-2 noise)."""
@@ -762,15 +762,21 @@ class StateEstimator:
         self._set_lag(b, dt)
 
     def _set_lag(self, n: int, dt: float) -> None:
-        """Every channel n steps late from now (an identified latency): the ring of
-        `_shift_increments` laid out from the model's increments of the last steps (as if
-        the latency had been declared from the start: the comparison with the estimate of
-        then, the noise monitor's increments), the latency's weight in the comparison
-        ramping from 0 to 1 over ID_BLEND (at once, the estimate would jump by the motion over
-        the latency, a kick of the chain's virtual commands)."""
-        self.delays = (n * dt,) * 6
+        """The identified axis's channels (the winch's angle and rate) n steps late from now:
+        the ring of `_shift_increments` laid out from the model's increments of the last
+        steps (as if the latency had been declared from the start: the comparison with the
+        estimate of then, the noise monitor's increments, the gains' latency floor), the
+        latency's weight in the comparison ramping from 0 to 1 over ID_BLEND (at once, the
+        estimate would jump by the motion over the latency, a kick of the chain's virtual
+        commands). The other axes stay timely: their sensors may be other sensors (behind
+        the realistic suite, its 6 ms encoder speed given to the 1 ms position and the 50 ms
+        DVL as well made Case 2 diverge, 22 m; 4.2 cm so)."""
+        d = [0.0] * 6
+        for c in AXES[ID_AXIS]:
+            d[c] = n * dt
+        self.delays = tuple(d)
         self._has_delay = n > 0
-        self._lag_steps = (n,) * 6
+        self._lag_steps = tuple(int(v / dt + 0.5) for v in d)
         self._lag_dt = dt
         R = n + 2
         # the n increments before this step's, oldest first (this step's comes with the
