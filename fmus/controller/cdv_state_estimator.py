@@ -55,6 +55,13 @@ estimates alone, so a correction is not applied twice). A 50 ms-old DVL velocity
 the current estimate instead reads the vehicle's acceleration over 50 ms (up to 0.13 m/s in
 Case 2) as a velocity error, and the loop diverged.
 
+Latency identification (`identify_delay`, the controllers' lever est_delay_id): with no
+latency declared, the winch channels' latency is found from the winch rate, whose increments
+the torque moves at once: a sample n steps late changes by the model's increment of n steps
+before (`_identify_delay`); the winch's channels are then fused as declared (`_set_lag`), the
+vehicle's and the wheel's stay timely (their sensors may be others, and a wrong latency on
+the vehicle's position destabilises).
+
 Resolution (`resolution`, RESOLUTION_FLOOR): a quantized channel (an encoder without noise)
 rounds the signal to multiples of its quantum q; the rounding error is correlated from sample
 to sample, and the second-difference monitor counts a noise-free 1 mm encoder as about 0.3 mm
