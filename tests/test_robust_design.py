@@ -359,6 +359,16 @@ def test_an_undeclared_latency_is_identified(lag, noise):
     assert est.delays == (0.0,) * 4 + (lag * H,) * 2 and est.identifying   # (settles later)
 
 
+def test_reset_forgets_an_identified_latency():
+    """After reset the estimator is as constructed: the declared latencies (none), lag 0, the
+    identification running again (before, the identified 5 ms stayed in `delays` while the
+    lag restarted at 0)."""
+    est, _ = _identification_run(5, 0.0, 0.6)
+    assert est.delays[4:] == (5 * H, 5 * H)
+    est.reset([0.0] * 6)
+    assert est.delay_steps == 0 and est.delays == (0.0,) * 6 and est.identifying
+
+
 @pytest.mark.parametrize("noise", [0.0, 1.0])
 def test_no_latency_is_found_where_there_is_none(noise):
     """Timely channels, exact or behind the row-2 noise: the lag stays 0 (no delay declared,

@@ -439,7 +439,7 @@ class StateEstimator:
         self.delays = tuple(float(v) for v in delays)
         self._has_delay = any(self.delays)
         self._lag_steps: tuple = ()   # n_c = round(delay_c / dt), set at the first prediction
-        self.declared = tuple(v > 0.0 for v in self.delays)
+        self._declared = self.delays   # (an identified latency replaces them until reset)
         self.identify_delay = bool(identify_delay)
         self.jump_q = float(jump_q)   # 1: no jump detection
         self.jump_level = float(jump_level)
@@ -525,7 +525,9 @@ class StateEstimator:
         # model's increment (newest first), the running mean squares S_n, the identified lag
         # (steps), the time since the start or the last change, the candidate and how long
         # it has held
-        self._id_on = self.identify_delay and not any(self.declared)
+        self.delays = self._declared   # an identified latency is forgotten
+        self._has_delay = any(self.delays)
+        self._id_on = self.identify_delay and not self._has_delay
         self._id_incs: list = []   # (posterior, prior) of the last steps (newest first)
         self.lag_weight = 1.0      # the identified latency's weight (ramps to 1)
         self._id_y: Optional[float] = None
