@@ -50,11 +50,12 @@ def test_bench_short(tmp_path, capsys):
     for k in ("floor", "plain IBTSMC", "plain ABTSMC", "plain IBC", "plain hydraulic",
               "monolithic IBTSMC"):
         assert us[k] > 0, k
-    # the project's FMUs do more than the trivial ones
-    assert us["plain IBTSMC"] > us["floor"]
+    # no ordering of the timings is asserted: 50 steps beside another test worker are noise
+    # (the CI of 2026-12-15 measured libcosim's floor above libcosim's I-BTSMC); the ratios
+    # are what bench reports, computed from the same medians
     assert b["ratios"]["plain IBTSMC / floor"] == pytest.approx(us["plain IBTSMC"] / us["floor"])
     if us.get("libcosim floor") is not None:   # libcosimpy installed: its own floor, and ours
-        assert 0 < us["libcosim floor"] < us["libcosim IBTSMC"]
+        assert us["libcosim floor"] > 0 and us["libcosim IBTSMC"] > 0
         assert b["ratios"]["libcosim IBTSMC / libcosim floor"] == pytest.approx(
             us["libcosim IBTSMC"] / us["libcosim floor"])
 
