@@ -211,6 +211,8 @@ _GAIN_CACHE: dict = {}
 GRID_POS = (-7.0, -1.0, 13)
 GRID_RATE = (-6.0, 0.0, 13)
 _TABLE_CACHE: dict = {}
+#: dt -> round(dt, 12), the tables' key (at most 256 step sizes kept)
+_DT_KEY: dict = {}
 #: gain tables kept per process (each holds the cells solved so far)
 TABLE_CACHE_SIZE = 16
 #: the adaptive gains are re-interpolated every GAIN_EVERY samples (the noise level moves on
@@ -248,7 +250,11 @@ def gain_table(dt: float, q_acc: float, q_dist: float, order: int = 1) -> GainTa
     # the table of the rounded step: steps that differ in their last bits (a host's float
     # time grid) share it, and its gains must not depend on which of them came first in the
     # process (every FMU instance of a process shares this cache)
-    dt_key = round(dt, 12)
+    dt_key = _DT_KEY.get(dt)
+    if dt_key is None:
+        dt_key = round(dt, 12)
+        if len(_DT_KEY) < 256:
+            _DT_KEY[dt] = dt_key
     key = (dt_key, q_acc, q_dist, order, GRID_POS, GRID_RATE)
     # least recently used out (the fast gains' boost moves with the noise level: a new
     # table at each of their updates, which must not push out the tables in steady use)
@@ -273,16 +279,21 @@ def _cell(log10_sigma: float, g) -> tuple:
     return i, u - i
 
 
+_HALF_LOG10 = 0.5 / math.log(10.0)
+
+
 def interpolated_gain(table: list, sigma2_pos: float, sigma2_rate: float) -> list:
     """K (rows) bilinear in (log sigma_pos, log sigma_rate) from `gain_table`; sigma2: the
     noise variances (a zero variance is clamped to the grid's first point)."""
-    half_log10 = 0.5 / math.log(10.0)
-    lp = half_log10 * math.log(sigma2_pos) if sigma2_pos > 0.0 else -1e300
-    lr = half_log10 * math.log(sigma2_rate) if sigma2_rate > 0.0 else -1e300
+    lp = _HALF_LOG10 * math.log(sigma2_pos) if sigma2_pos > 0.0 else -1e300
+    lr = _HALF_LOG10 * math.log(sigma2_rate) if sigma2_rate > 0.0 else -1e300
     i, a = _cell(lp, GRID_POS)
     j, b = _cell(lr, GRID_RATE)
-    k00, k01 = table.cell(i, j), table.cell(i, j + 1)
-    k10, k11 = table.cell(i + 1, j), table.cell(i + 1, j + 1)
+    cells = table.cells   # (the solved cells read directly; cell() solves a missing one)
+    k00 = cells.get((i, j)) or table.cell(i, j)
+    k01 = cells.get((i, j + 1)) or table.cell(i, j + 1)
+    k10 = cells.get((i + 1, j)) or table.cell(i + 1, j)
+    k11 = cells.get((i + 1, j + 1)) or table.cell(i + 1, j + 1)
     c00, c01, c10, c11 = (1.0 - a) * (1.0 - b), (1.0 - a) * b, a * (1.0 - b), a * b
     flat = [c00 * w + c01 * x + c10 * y + c11 * z for w, x, y, z in zip(k00, k01, k10, k11)]
     return [flat[r:r + 2] for r in range(0, len(flat), 2)]
@@ -1018,19 +1029,23 @@ class StateEstimator:
         read at 1 kHz: the gain of a 10 ms filter, applied every 10th step); the slower channel
         counts with its variance * (N / N_f)^2 (a 10 Hz DVL beside a 1 kHz position: 1e4, since
         its value is up to a period old; the axis leans on the faster channel)."""
-        return (self._counted(j, dt, 0, boost), self._counted(j, dt, 1, boost),
-                int(min(self._period(2 * j), self._period(2 * j + 1)) + 0.5))
+        Np, Nv = self._period(2 * j), self._period(2 * j + 1)
+        return (self._counted(j, dt, 0, boost, periods=(Np, Nv)),
+                self._counted(j, dt, 1, boost, periods=(Nv, Np)),
+                int(min(Np, Nv) + 0.5))
 
     def _period(self, ch: int) -> float:
         """Channel ch's sample period in steps, N = 1 / (1 - hold fraction)."""
-        return 1.0 / max(1e-3, 1.0 - self.hold[ch])
+        u = 1.0 - self.hold[ch]
+        return 1.0 / (u if u > 1e-3 else 1e-3)
 
     def _counted(self, j: int, dt: float, which: int, boost: float = 1.0,
-                 floor: bool = True) -> float:
+                 floor: bool = True, periods: Optional[tuple] = None) -> float:
         """counted_variances' position (which = 0) or rate (1) variance of axis j; floor=False:
-        without the latency floor (the measured part)."""
+        without the latency floor (the measured part). periods: (N, No) of this channel and
+        the axis' other one, if the caller has them."""
         ch = 2 * j + which
-        N, No = self._period(ch), self._period(2 * j + 1 - which)
+        N, No = periods or (self._period(ch), self._period(2 * j + 1 - which))
         f = (N if N < No else No) / N      # N_f / N_c
         c = self.scale[ch]
         v = self.ms[ch] / 6.0
