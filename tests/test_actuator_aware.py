@@ -58,7 +58,9 @@ def test_rows_through_the_winch_on_a_short_horizon(scenario, controller, window,
     fixes of issue 9's third round that turned divergence into bounded runs."""
     prep = run_cmd.prepare(scenario, controller, None, [])
     prep = run_cmd.shorten(prep, window[1])
-    res = run_cmd.execute(prep)
+    # monolithic: the same slave classes and numbers as the FMUs (tests/test_run.py,
+    # test_cosim_equals_monolithic, on the realistic suite too) at half the cost
+    res = run_cmd.execute(prep, "monolithic")
     assert res.status == "ok"
     col = {c: i for i, c in enumerate(res.columns)}
     t = np.asarray(res.times)
@@ -174,7 +176,7 @@ def test_a_100_hz_sensor_suite_on_a_short_horizon(case, bound):
     cm, docs/robustness.md)."""
     sets = [f"sensors.sample_period{i}=0.01" for i in range(1, 7)]
     prep = run_cmd.shorten(run_cmd.prepare(f"case{case}_sensors", None, None, sets), 6.0)
-    res = run_cmd.execute(prep)
+    res = run_cmd.execute(prep, "monolithic")   # (the FMUs' numbers, see above)
     assert res.status == "ok"
     col = {c: i for i, c in enumerate(res.columns)}
     t = np.asarray(res.times)
