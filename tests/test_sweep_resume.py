@@ -63,6 +63,9 @@ def test_rowlog_appends_whole_lines_and_drops_a_torn_one(tmp_path):
 
 
 def test_stop_guard_raises_outside_and_defers_inside_a_shielded_section():
+    # the handlers it restores: Python's default_int_handler, or SIG_IGN when the suite runs
+    # as a background job of a non-interactive shell (which starts it with SIGINT ignored)
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     with resumable.StopGuard() as guard:
         with guard.shielded():
             os.kill(os.getpid(), signal.SIGTERM)
@@ -78,7 +81,7 @@ def test_stop_guard_raises_outside_and_defers_inside_a_shielded_section():
                 pass
         assert stop.value.exit_status == 130
         os.kill(os.getpid(), signal.SIGINT)   # while stopping: recorded, not raised
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert {s: signal.getsignal(s) for s in before} == before
 
 
 def test_definition_names_the_first_difference(tmp_path):
