@@ -65,3 +65,19 @@ def test_reproduce_bad_input(tmp_path, capsys):
     assert "unknown preset 'fast'" in capsys.readouterr().err
     assert cli.main(["reproduce", "--out", str(tmp_path), "--jobs", "0"]) == 2
     assert cli.main(["bench", "--repeat", "0"]) == 2
+
+
+def test_steady_breakdown_tool_runs(capsys):
+    """docs/tools/steady_breakdown.py (the in-process breakdowns of docs/cases_bench.md) on a
+    few steps: every listed part was called (a renamed method would leave a zero or raise),
+    the slaves' methods are restored afterwards."""
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parent.parent / "docs" / "tools" / "steady_breakdown.py"
+    spec = importlib.util.spec_from_file_location("steady_breakdown", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = mod.breakdown("IBTSMC", warmup=20, steps=40)
+    assert set(out) >= {"step", "compiled chain", "compiled prediction", "compiled plant RK4 step"}
+    assert all(v > 0.0 for v in out.values()), [k for k, v in out.items() if not v > 0.0]
+    assert all(getattr(cls, name).__qualname__.endswith(name) for cls, name, _ in mod.METHODS)

@@ -1,0 +1,143 @@
+"""Where a steady communication step of plant + controller goes, in process (no FMI).
+
+The numbers of docs/cases_bench.md's breakdowns: the scenario's plant and controller slave
+classes (the FMUs' Python, as `--mode monolithic` runs them) connected as `cdvsim bench`'s
+plain loop connects the FMUs (x1..x6 to the controller, u to the plant's tau), stepped past the
+transient, then timed per step with each listed method wrapped in a timer (inclusive times;
+the wrappers add about 0.2 us per call), and the compiled straight-line functions (cdv_autodiff)
+timed alone on the inputs of the last step (the best of 5 timeit repeats).
+
+    python docs/tools/steady_breakdown.py [--controller IBTSMC] [--warmup 3000] [--steps 6000]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+import timeit
+
+from cdvsim.fmus.controller import cdv_chain_core as chain
+from cdvsim.fmus.controller import cdv_controller_core as core
+from cdvsim.fmus.controller import cdv_state_estimator as est
+from cdvsim.fmus.plant import cdv_plant_model as plant
+from cdvsim.master import run_cmd
+from cdvsim.master.slaves import InProcessSlave
+
+#: (class, method, label): timed inclusively; an indented label is a part of the one above
+METHODS = [
+    (core.Controller, "output", "Controller.output (u at t_k)"),
+    (est.StateEstimator, "correct", "  StateEstimator.correct"),
+    (est.StateEstimator, "rate_sigma", "  StateEstimator.rate_sigma"),
+    (core.Controller, "_shaped", "  Controller._shaped"),
+    (chain.ChainCore, "output", "  ChainCore.output"),
+    (chain.ChainCore, "evaluate", "    ChainCore.evaluate (compiled chain + torque terms)"),
+    (core.Controller, "_outputs", "  Controller._outputs"),
+    (core.Controller, "advance", "Controller.advance (t_k -> t_k+1)"),
+    (chain.ChainCore, "advance", "  ChainCore.advance"),
+    (est.StateEstimator, "predict", "  StateEstimator.predict"),
+    (est.StateEstimator, "adaptive_gains", "    StateEstimator.adaptive_gains"),
+    (est.StateEstimator, "_observe_noise", "    StateEstimator._observe_noise"),
+    (est.StateEstimator, "_detect_jump", "    StateEstimator._detect_jump"),
+    (core.Controller, "_adapt_radius", "  Controller._adapt_radius"),
+]
+
+
+def _timed(acc: dict, label: str, fn):
+    clock = time.perf_counter
+
+    def wrapper(*args, **kwargs):
+        t0 = clock()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            acc[label] += clock() - t0
+    return wrapper
+
+
+def breakdown(controller: str = "IBTSMC", warmup: int = 3000, steps: int = 6000,
+              h: float = 1e-3) -> dict:
+    """{label: us per step}; "step" the whole step with the wrappers in place."""
+    prep = run_cmd.prepare("case1", controller)
+    sl = {k: InProcessSlave(prep.scenario.components[k].fmu, k) for k in ("plant", "controller")}
+    for k, s in sl.items():
+        s.setup_experiment(0.0, (warmup + steps) * h)
+        if prep.bound.start_values.get(k):
+            s.set_start_values(prep.bound.start_values[k])
+    for s in sl.values():
+        s.enter_initialization_mode()
+    for s in sl.values():
+        s.exit_initialization_mode()
+    P, C = sl["plant"].slave, sl["controller"].slave
+    pv = [sl["plant"].variables[f"x{i}"].vr for i in range(1, 7)]
+    cv = [sl["controller"].variables[f"x{i}"].vr for i in range(1, 7)]
+    uv, tv = [sl["controller"].variables["u"].vr], [sl["plant"].variables["tau"].vr]
+    k = 0
+
+    def run(n):
+        nonlocal k
+        for _ in range(n):
+            t = k * h
+            C.set_real(cv, P.get_real(pv))
+            P.set_real(tv, C.get_real(uv))
+            P.do_step(t, h)
+            C.do_step(t, h)
+            k += 1
+
+    run(warmup)
+    acc = {label: 0.0 for _, _, label in METHODS}
+    saved = [(cls, name, getattr(cls, name)) for cls, name, _ in METHODS]
+    slave_calls = [("plant", P, "get_real"), ("plant", P, "set_real"), ("plant", P, "do_step"),
+                   ("controller", C, "set_real"), ("controller", C, "get_real"),
+                   ("controller", C, "do_step")]
+    for inst, obj, name in slave_calls:
+        acc[f"{inst} slave {name}"] = 0.0
+    try:
+        for (cls, name, fn), (_, _, label) in zip(saved, METHODS):
+            setattr(cls, name, _timed(acc, label, fn))
+        for inst, obj, name in slave_calls:
+            setattr(obj, name, _timed(acc, f"{inst} slave {name}", getattr(obj, name)))
+        t0 = time.perf_counter()
+        run(steps)
+        total = time.perf_counter() - t0
+    finally:
+        for cls, name, fn in saved:
+            setattr(cls, name, fn)
+        for _, obj, name in slave_calls:
+            obj.__dict__.pop(name, None)
+    out = {"step": 1e6 * total / steps}
+    out.update({label: 1e6 * v / steps for label, v in acc.items()})
+    # the compiled functions alone, on the inputs of the last step
+    ctrl = C.ctrl
+    cc, e = ctrl.core, ctrl.est
+    captured = {}
+    key = (cc.fast, bool(cc._dhat_rate) and cc._two)
+    fn = cc._compiled[key]
+    cc._compiled[key] = lambda inputs: captured.setdefault("chain", list(inputs)) and fn(inputs)
+    try:
+        run(1)
+    finally:
+        cc._compiled[key] = fn
+    funcs = {"compiled chain": (fn, captured["chain"]),
+             "compiled observer model": (cc._est_fn[cc.fast], [*P.x, *cc.S])}
+    if e is not None:
+        funcs["compiled prediction"] = (e._predict, (*e.x, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                                                     0.0, 0.5 * h, h, h))
+    funcs["compiled plant RK4 step"] = (plant.step_function(P.p, P.case, 0),
+                                        (*P.x, 0.0, k * h, (k + 0.5) * h, (k + 1) * h, h))
+    for label, (f, args) in funcs.items():
+        n = 5000
+        out[label] = 1e6 * min(timeit.repeat(lambda: f(args), number=n, repeat=5)) / n
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--controller", default="IBTSMC")
+    ap.add_argument("--warmup", type=int, default=3000)
+    ap.add_argument("--steps", type=int, default=6000)
+    a = ap.parse_args(argv)
+    for label, us in breakdown(a.controller, a.warmup, a.steps).items():
+        print(f"| {label} | {us:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
