@@ -8,6 +8,12 @@ the wrappers add about 0.2 us per call), and the compiled straight-line function
 timed alone on the inputs of the last step (the best of 5 timeit repeats).
 
     python docs/tools/steady_breakdown.py [--controller IBTSMC] [--warmup 3000] [--steps 6000]
+
+Instructions per step, which do not depend on the load of a shared machine (an A/B of two
+trees that times cannot resolve): the steps alone under callgrind, Collected / steps,
+
+    valgrind --tool=callgrind --collect-atstart=no --toggle-collect=builtin_eval \
+        --callgrind-out-file=/dev/null python docs/tools/steady_breakdown.py --count-only --steps 1000
 """
 from __future__ import annotations
 
@@ -53,13 +59,13 @@ def _timed(acc: dict, label: str, fn):
     return wrapper
 
 
-def breakdown(controller: str = "IBTSMC", warmup: int = 3000, steps: int = 6000,
-              h: float = 1e-3) -> dict:
-    """{label: us per step}; "step" the whole step with the wrappers in place."""
+def steady_pair(controller: str, warmup: int, h: float = 1e-3, stop_time: float = 60.0):
+    """(plant slave, controller slave, run) with run(n) taking n more steps of the plain
+    loop's order, after `warmup` steps."""
     prep = run_cmd.prepare("case1", controller)
     sl = {k: InProcessSlave(prep.scenario.components[k].fmu, k) for k in ("plant", "controller")}
     for k, s in sl.items():
-        s.setup_experiment(0.0, (warmup + steps) * h)
+        s.setup_experiment(0.0, stop_time)
         if prep.bound.start_values.get(k):
             s.set_start_values(prep.bound.start_values[k])
     for s in sl.values():
@@ -83,6 +89,14 @@ def breakdown(controller: str = "IBTSMC", warmup: int = 3000, steps: int = 6000,
             k += 1
 
     run(warmup)
+    return P, C, run
+
+
+def breakdown(controller: str = "IBTSMC", warmup: int = 3000, steps: int = 6000,
+              h: float = 1e-3) -> dict:
+    """{label: us per step}; "step" the whole step with the wrappers in place."""
+    P, C, run = steady_pair(controller, warmup, h)
+    k = warmup + steps + 1   # (the step of the compiled functions' timing below)
     acc = {label: 0.0 for _, _, label in METHODS}
     saved = [(cls, name, getattr(cls, name)) for cls, name, _ in METHODS]
     slave_calls = [("plant", P, "get_real"), ("plant", P, "set_real"), ("plant", P, "do_step"),
@@ -134,7 +148,15 @@ def main(argv=None) -> None:
     ap.add_argument("--controller", default="IBTSMC")
     ap.add_argument("--warmup", type=int, default=3000)
     ap.add_argument("--steps", type=int, default=6000)
+    ap.add_argument("--count-only", action="store_true",
+                    help="only the steps, inside eval(): the region that callgrind's "
+                    "--toggle-collect=builtin_eval counts (instructions per step, see the "
+                    "module docstring)")
     a = ap.parse_args(argv)
+    if a.count_only:
+        _, _, run = steady_pair(a.controller, a.warmup)
+        eval("run(n)", {"run": run, "n": a.steps})
+        return
     for label, us in breakdown(a.controller, a.warmup, a.steps).items():
         print(f"| {label} | {us:.2f} |")
 
