@@ -577,7 +577,7 @@ class Controller:
                                 "tau_s"), (*x, *ref, 0.0 if tau_s is None else tau_s)):
                 if not math.isfinite(v):
                     raise ValueError(f"input {name} = {v} is not finite at t = {t:.9g} s")
-        x = [float(v) for v in x]
+        x = list(map(float, x))
         key = (t, x, ref)
         again = self._again
         if again is not None and again[0] == key:

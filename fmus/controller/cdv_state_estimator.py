@@ -644,7 +644,7 @@ class StateEstimator:
             raise FloatingPointError("state estimate turned non-finite")
         fresh = None
         if y is not None:
-            y = [float(v) for v in y]
+            y = list(map(float, y))
             last = self._y_last
             if last is not None:   # the channels' hold fractions (see adaptive_gains)
                 fresh = [a != b for a, b in zip(y, last)]
