@@ -51,3 +51,13 @@ def test_cli_build_without_a_c_compiler_exits_2_with_one_line(tmp_path, capsys, 
     with zipfile.ZipFile(tmp_path / "Sensors.fmu") as zf:
         bins = sorted(n for n in zf.namelist() if n.startswith("binaries/linux64/"))
     assert bins == ["binaries/linux64/Sensors.so"]
+
+
+def test_project_version_is_the_installed_distributions(monkeypatch):
+    """The version in the per-user FMU cache's path: read off the dist-info folder beside the
+    installed package (an install), or importlib.metadata's (an editable install); the same
+    string either way."""
+    from importlib.metadata import version
+    monkeypatch.setattr(build, "_VERSION", [])
+    assert build._project_version() == version("cdvsim")
+    assert build._VERSION == [version("cdvsim")]     # once per process
