@@ -16,7 +16,9 @@ Measured in one run, so that the ratios compare numbers taken under the same loa
 * monolithic: `--mode monolithic` (the same functions without FMI).
 
 Every number is the median of `--repeat` runs; the runs of one repeat are taken one after the
-other (alternating), so a change of load hits all of them.
+other (alternating), so a change of load hits all of them. The table shows each row's range of
+samples and each ratio's range over the repeats (the ratio of one repeat's samples): on a shared
+VM the scatter within one run can be as large as a goal's margin.
 """
 from __future__ import annotations
 
@@ -238,6 +240,7 @@ def bench(repeat: int = 3, plain_seconds: float = 5.0, controllers=CONTROLLERS,
         for c in controllers:
             if us.get(f"libcosim {c}") is not None:
                 out["ratios"][f"libcosim {c} / libcosim floor"] = us[f"libcosim {c}"] / us["libcosim floor"]
+    out["ratio_samples"] = {k: ratio_samples(out, k) for k in out["ratios"]}
     return out
 
 
@@ -251,20 +254,37 @@ def goal_of(ratio: str) -> float | None:
     return None
 
 
+def _spread(values) -> str:
+    vals = [v for v in values if v is not None]
+    return f"{min(vals):.1f}-{max(vals):.1f}" if vals else "n/a"
+
+
+def ratio_samples(b: dict, ratio: str) -> list:
+    """The ratio `a / b` of bench's dict in each repeat (the samples of one repeat are taken
+    one after the other): the scatter within the run behind the ratio of the medians."""
+    num, den = (x.strip() for x in ratio.split(" / "))
+    s = b["samples_us"]
+    return [x / y for x, y in zip(s.get(num, []), s.get(den, []))
+            if x is not None and y is not None]
+
+
 def table(b: dict) -> str:
     mc, us = b["machine"], b["us_per_step"]
     load = f", load average {mc['load_average']:.1f}" if mc.get("load_average") is not None else ""
     lines = [f"{mc['cpu']}, {mc['cores']} cores, Python {mc['python']}{load}; medians of "
              f"{b['repeat']} (plain loops over {b['plain_steps']} steps of 1 ms)", "",
-             "| what | us per step |", "|---|---|"]
+             "| what | us per step | samples |", "|---|---|---|"]
     for k, v in us.items():
-        lines.append(f"| {k} | {'n/a' if v is None else f'{v:.1f}'} |")
-    lines += ["", "| ratio | measured | goal |", "|---|---|---|"]
+        lines.append(f"| {k} | {'n/a' if v is None else f'{v:.1f}'} | "
+                     f"{_spread(b['samples_us'].get(k, []))} |")
+    lines += ["", "| ratio | measured | per repeat | goal |", "|---|---|---|---|"]
     for k, v in b["ratios"].items():
         goal = goal_of(k)
         verdict = ("none" if goal is None else
                    f"<= {goal} {'(met)' if v <= goal else '(NOT met)'}")
-        lines.append(f"| {k} | {v:.2f} | {verdict} |")
+        per = ratio_samples(b, k)
+        spread = f"{min(per):.3f}-{max(per):.3f}" if per else "n/a"
+        lines.append(f"| {k} | {v:.3f} | {spread} | {verdict} |")
     return "\n".join(lines)
 
 

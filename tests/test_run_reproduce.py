@@ -54,6 +54,12 @@ def test_bench_short(tmp_path, capsys):
     # (the CI of 2026-12-15 measured libcosim's floor above libcosim's I-BTSMC); the ratios
     # are what bench reports, computed from the same medians
     assert b["ratios"]["plain IBTSMC / floor"] == pytest.approx(us["plain IBTSMC"] / us["floor"])
+    # the scatter within the run: each repeat's own ratio, and each row's range of samples
+    s = b["samples_us"]
+    assert b["ratio_samples"]["plain IBTSMC / floor"] == pytest.approx(
+        [x / y for x, y in zip(s["plain IBTSMC"], s["floor"])])
+    assert "| ratio | measured | per repeat | goal |" in cap.out
+    assert f"| floor | {us['floor']:.1f} | {min(s['floor']):.1f}-{max(s['floor']):.1f} |" in cap.out
     if us.get("libcosim floor") is not None:   # libcosimpy installed: its own floor, and ours
         assert us["libcosim floor"] > 0 and us["libcosim IBTSMC"] > 0
         assert b["ratios"]["libcosim IBTSMC / libcosim floor"] == pytest.approx(
