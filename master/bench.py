@@ -254,9 +254,9 @@ def goal_of(ratio: str) -> float | None:
     return None
 
 
-def _spread(values) -> str:
+def _spread(values, digits: int = 1) -> str:
     vals = [v for v in values if v is not None]
-    return f"{min(vals):.1f}-{max(vals):.1f}" if vals else "n/a"
+    return f"{min(vals):.{digits}f}-{max(vals):.{digits}f}" if vals else "n/a"
 
 
 def ratio_samples(b: dict, ratio: str) -> list:
@@ -282,9 +282,7 @@ def table(b: dict) -> str:
         goal = goal_of(k)
         verdict = ("none" if goal is None else
                    f"<= {goal} {'(met)' if v <= goal else '(NOT met)'}")
-        per = ratio_samples(b, k)
-        spread = f"{min(per):.3f}-{max(per):.3f}" if per else "n/a"
-        lines.append(f"| {k} | {v:.3f} | {spread} | {verdict} |")
+        lines.append(f"| {k} | {v:.3f} | {_spread(b['ratio_samples'][k], 3)} | {verdict} |")
     return "\n".join(lines)
 
 

@@ -18,6 +18,7 @@ information, stripped and without a build id, so that the same compiler gives th
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import os
@@ -406,27 +407,19 @@ def ensure_fmu(name: str, cache_dir: Path) -> Path:
     return fmu
 
 
-_VERSION: list = []
-
-
+@functools.lru_cache(maxsize=None)
 def _project_version() -> str:
     """The installed distribution's version, once per process: read off the name of its
     `cdvsim-<version>.dist-info` folder beside the package (importing importlib.metadata
     costs 35-70 ms, a tenth of a short `cdvsim run`), else importlib.metadata's answer."""
-    if _VERSION:
-        return _VERSION[0]
-    site = Path(__file__).resolve().parent.parent.parent
-    found = sorted(site.glob("cdvsim-*.dist-info"))
+    found = sorted(Path(__file__).resolve().parent.parent.parent.glob("cdvsim-*.dist-info"))
     if len(found) == 1:
-        v = found[0].name[len("cdvsim-"):-len(".dist-info")]
-    else:
-        try:
-            from importlib.metadata import version
-            v = version("cdvsim")
-        except Exception:  # pragma: no cover - not installed
-            v = "dev"
-    _VERSION.append(v)
-    return v
+        return found[0].name[len("cdvsim-"):-len(".dist-info")]
+    try:
+        from importlib.metadata import version
+        return version("cdvsim")
+    except Exception:  # pragma: no cover - not installed
+        return "dev"
 
 
 def default_build_dir() -> Path:

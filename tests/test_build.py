@@ -53,11 +53,12 @@ def test_cli_build_without_a_c_compiler_exits_2_with_one_line(tmp_path, capsys, 
     assert bins == ["binaries/linux64/Sensors.so"]
 
 
-def test_project_version_is_the_installed_distributions(monkeypatch):
+def test_project_version_is_the_installed_distributions():
     """The version in the per-user FMU cache's path: read off the dist-info folder beside the
     installed package (an install), or importlib.metadata's (an editable install); the same
     string either way."""
     from importlib.metadata import version
-    monkeypatch.setattr(build, "_VERSION", [])
+    build._project_version.cache_clear()
     assert build._project_version() == version("cdvsim")
-    assert build._VERSION == [version("cdvsim")]     # once per process
+    assert build._project_version() == version("cdvsim")
+    assert build._project_version.cache_info().misses == 1     # once per process

@@ -211,8 +211,6 @@ _GAIN_CACHE: dict = {}
 GRID_POS = (-7.0, -1.0, 13)
 GRID_RATE = (-6.0, 0.0, 13)
 _TABLE_CACHE: dict = {}
-#: dt -> round(dt, 12), the tables' key (at most 256 step sizes kept)
-_DT_KEY: dict = {}
 #: gain tables kept per process (each holds the cells solved so far)
 TABLE_CACHE_SIZE = 16
 #: the adaptive gains are re-interpolated every GAIN_EVERY samples (the noise level moves on
@@ -250,11 +248,7 @@ def gain_table(dt: float, q_acc: float, q_dist: float, order: int = 1) -> GainTa
     # the table of the rounded step: steps that differ in their last bits (a host's float
     # time grid) share it, and its gains must not depend on which of them came first in the
     # process (every FMU instance of a process shares this cache)
-    dt_key = _DT_KEY.get(dt)
-    if dt_key is None:
-        dt_key = round(dt, 12)
-        if len(_DT_KEY) < 256:
-            _DT_KEY[dt] = dt_key
+    dt_key = round(dt, 12)
     key = (dt_key, q_acc, q_dist, order, GRID_POS, GRID_RATE)
     # least recently used out (the fast gains' boost moves with the noise level: a new
     # table at each of their updates, which must not push out the tables in steady use)
