@@ -725,14 +725,15 @@ def _station_keeping(steps, seed=1):
 
 def test_the_radius_scale_waits_for_the_vehicle_to_travel(monkeypatch):
     """est_radius adapts only while the reference moves (TRAVEL_MIN_SPEED): standing still, a
-    radius error and a disturbance are confounded, and the ungated gradient took rho from 1
-    to 0.76 within 1 s of station keeping behind noise against a current (then the loop
-    diverged: 348 m over [10, 20] s; gated 0.128 cm, `docs/robustness.md`)."""
+    radius error and a disturbance are confounded. The gate is now the second guard: ungated,
+    the joint (rho, b) filter itself explains the current by b (rho within 1 %; the gradient
+    law before it took rho from 1 to 0.76 within 1 s of station keeping behind noise against a
+    current, and the loop diverged: 348 m over [10, 20] s)."""
     c, x = _station_keeping(1000)
     assert c.rho == 1.0 and abs(x[0]) < 0.01
     monkeypatch.setattr(cc, "TRAVEL_MIN_SPEED", 0.0)
     c, x = _station_keeping(1000)
-    assert c.rho < 0.9                      # the gate does the work
+    assert c.rho != 1.0 and abs(c.rho - 1.0) < 0.01 and abs(x[0]) < 0.01
 
 
 @pytest.mark.parametrize("scenario, bound", [("station_keeping_sensors", 0.01),

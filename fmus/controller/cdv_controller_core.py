@@ -245,9 +245,10 @@ LEVER_DOC = {
                    "the estimator's d_hat, instead of the observer's model d_i_hat' = 0 (lever; "
                    "exclusive with sampled_do_rate)",
     "est_radius": "with state_estimator: scale the measured angles x3..x6 by rho, an online "
-                  "estimate of R_true / R (normalised gradient on the estimator's d2_hat with "
-                  "the regressor d(F1 - F2)/dR / (M + dM)), so that the known model's cable "
-                  "deformations hold for a winch and wheel radius off the nominal (lever)",
+                  "estimate of R_true / R (a two-state Kalman filter of rho and a slow "
+                  "disturbance on the estimator's d2_hat, the regressor the travel (k1 + k2) "
+                  "x1 / (M + dM)), so that the known model's cable deformations hold for a "
+                  "winch and wheel radius off the nominal (lever)",
     "est_jump": "with state_estimator: detect steps of the vehicle's disturbance d2 (the "
                 "running mean of its normalised position innovation over est_jump_window, "
                 "less its baseline, above est_jump_level) and raise the vehicle axis' "
@@ -272,8 +273,9 @@ GAIN_DOC.update({
                  "(m/s2)^2 s (0: the model is trusted, the d_i states take the model error)",
     "est_noise_window": "state estimator with est_adaptive: time constant of the running mean "
                         "square that measures the noise level, s",
-    "est_radius_rate": "with est_radius: adaptation rate gamma of the angle scale rho, 1/s "
-                       "(rho' = gamma phi d2_hat / (1 + phi^2), phi = d(F1 - F2)/dR / (M + dM))",
+    "est_radius_rate": "with est_radius: adaptation gain gamma of the angle scale rho: the "
+                       "joint filter takes the residual d2_hat's noise density as "
+                       "RADIUS_NOISE / gamma = 0.05 / gamma (m/s2)^2 s (larger gamma, faster rho)",
     "est_rate_sigma": "with est_do_rate: the observers' rate from the estimator is weighted by "
                       "1 / (1 + (sigma_hat / est_rate_sigma)^2), sigma_hat the measured noise "
                       "of the rate channel (x2; x4 for the printed chain's step 4), m/s or rad/s",
@@ -317,6 +319,18 @@ JUMP_LAMBDA_WEIGHT = 0.05
 #: channel late and declared: 1 ms (0.6, the realistic suite) it helps; 2 ms (1.2) it raised
 #: the RMS torque from 58 to 100 N.m; 3 and 4 ms (1.8, 2.4) diverged (1.47, 1.49 cm without)
 JUMP_LAMBDA_LATENCY = 1.0
+#: est_radius's joint (rho, b) filter (Controller._adapt_radius): the prior deviation of rho
+#: (the +-20 % a radius may be off), of the disturbance b (m/s^2), b's bandwidth (rad/s: it
+#: follows Case 1's current d2 = sin(t/2) + 1), rho's drift intensity (1/s) and the
+#: residual's noise density at est_radius_rate = 1 ((m/s^2)^2 s; the density is RADIUS_NOISE /
+#: est_radius_rate, 0.1 at the default 0.5). Chosen over b's bandwidth 0.3 and 3 rad/s, the
+#: density x10 and the deformation-carrying regressor on q (docs/robustness.md, "Reversing
+#: and zero-mean references")
+RADIUS_SIGMA = 0.2
+RADIUS_BIAS_SIGMA = 3.0
+RADIUS_BIAS_BW = 1.0
+RADIUS_DRIFT = 1e-4
+RADIUS_NOISE = 0.05
 #: the reference's speed (m/s) from which the vehicle travels: below it est_radius does not
 #: adapt and D10's fast observer does not act.
 #: est_radius: a radius error shows as a cable-deformation error that grows with the travel,
@@ -533,6 +547,7 @@ class Controller:
         self._do_rate = bool(vals["est_do_rate"]) and self.est is not None
         self._radius = bool(vals["est_radius"]) and self.est is not None
         self.rho = 1.0          # est_radius: the angle scale R_true / R
+        self._rho_kf = None     # est_radius: (b, P_rr, P_rb, P_bb) of the joint (rho, b) filter
         self._y = None          # the last raw measurement (the estimator's noise monitor)
         self._last = None
         self._again = None      # ((t, x, ref), chain state x, x1d..) of the last output()
@@ -558,6 +573,7 @@ class Controller:
             self.est.reset(x0)
         self._est_post = None
         self.rho = 1.0
+        self._rho_kf = None
         self.mon["phi4"] = -self.vals["lambda4"] * x0[3]
         self.mon["d4_hat"] = 0.0
         self._last = None
@@ -644,19 +660,46 @@ class Controller:
         return out
 
     def _adapt_radius(self, dt: float) -> None:
-        """Lever est_radius: rho' = gamma phi d2_hat / (1 + phi^2), the normalised gradient
-        of the vehicle's acceleration residual d2_hat (the estimator's) on the angle scale
-        rho = R_true / R: with angles off by the factor rho / rho_hat the model's vehicle force
-        errs by phi (rho - rho_hat), phi = (k1 q1 + k2 q2) R / (M + dM) (q the unscaled angles,
-        k_i the local cable stiffnesses K_i1 + 3 K_i2 delta_i^2). rho is kept in [0.5, 2]."""
+        """Lever est_radius: the angle scale rho = R_true / R and the vehicle's slowly varying
+        disturbance b estimated together from the estimator's acceleration residual d2_hat.
+        Angles off by rho / rho_hat make the model's cable deformations R q - x err by
+        (rho - rho_hat) R q, which during travel is (rho - rho_hat) x1 on both cables, so the
+        model's vehicle force errs by phi (rho - rho_hat), phi = (k1 + k2) x1_hat / (M + dM)
+        (k_i the local stiffnesses K_i1 + 3 K_i2 delta_i^2): y = d2_hat + phi rho_hat = phi rho
+        + b. A two-state Kalman filter on that regression (rho a near-constant of prior
+        deviation RADIUS_SIGMA, b a random walk of bandwidth RADIUS_BIAS_BW) gives rho only the
+        part of the residual that follows the travel; a residual that stays while x1 moves is
+        a disturbance. (The normalised gradient before it, rho' = gamma phi d2_hat / (1 +
+        phi^2) on the angles q, took every residual for a radius error: behind the row-2
+        noise rho_hat 1 -> 0.78 within 2 s of a reverse ramp x1d = -0.5 t against Case 1's
+        current, 0.5 on x1d = 0.5 sin t, and both diverged; docs/robustness.md.) The regressor
+        is the travel, not q: q also carries the deformation that the disturbance's force
+        itself sets, which would make phi follow the disturbance. rho is kept in [0.5, 2]."""
+        gamma = self.vals["est_radius_rate"]
+        if gamma <= 0.0:    # gamma = 0: the scale held at the nominal radius
+            return
         p = self.p
         xh, dh = self._est_post[0], self._est_post[1]
-        r = self.rho
-        q1, q2 = xh[4] / r, xh[2] / r
         e1 = p.R * xh[4] - xh[0]
         e2 = xh[0] - p.R * xh[2]
-        phi = ((p.K11 + 3.0 * p.K12 * e1 * e1) * q1 + (p.K21 + 3.0 * p.K22 * e2 * e2) * q2) * p.R / p.mass
-        r += dt * self.vals["est_radius_rate"] * phi * dh[0] / (1.0 + phi * phi)
+        k1 = p.K11 + 3.0 * p.K12 * e1 * e1
+        k2 = p.K21 + 3.0 * p.K22 * e2 * e2
+        phi = (k1 + k2) * xh[0] / p.mass
+        kf = self._rho_kf
+        if kf is None:      # b starts at the first residual: the disturbance until phi moves
+            kf = [dh[0], RADIUS_SIGMA ** 2, 0.0, RADIUS_BIAS_SIGMA ** 2]
+            self._rho_kf = kf
+        b, prr, prb, pbb = kf
+        rc = RADIUS_NOISE / gamma
+        prr += RADIUS_DRIFT * dt
+        pbb += RADIUS_BIAS_BW * RADIUS_BIAS_BW * rc * dt
+        a = prr * phi + prb
+        c = prb * phi + pbb
+        si = 1.0 / (phi * a + c + rc / dt)
+        nu = dh[0] - b
+        r = self.rho + a * si * nu
+        b += c * si * nu
+        kf[0], kf[1], kf[2], kf[3] = b, prr - a * a * si, prb - a * c * si, pbb - c * c * si
         r = 0.5 if r < 0.5 else (2.0 if r > 2.0 else r)
         # the filter's prior (angles, their rates and accelerations) into the new scale, so
         # that the next innovation does not see the change of scale as a jump of the angles
