@@ -737,12 +737,16 @@ def test_the_radius_scale_waits_for_the_vehicle_to_travel(monkeypatch):
 
 
 @pytest.mark.parametrize("scenario, bound", [("station_keeping_sensors", 0.01),
-                                             ("point_to_point_sensors", 0.01)])
+                                             ("point_to_point_sensors", 0.01),
+                                             ("sine_sensors", 0.01),
+                                             ("reverse_ramp_sensors", 0.01)])
 def test_station_keeping_and_point_to_point_behind_noise(scenario, bound):
-    """The bundled scenarios beyond the paper's cases: the default I-BTSMC holds x1d = 0, and
-    moves 2 m and stops, against Case 1's disturbances behind the row-2 noise (before the
-    radius scale waited for the vehicle to travel, both diverged: 348 m and 417 m over their
-    20 s windows). Run to 8 s (the move is over at 6 s), the window the run's second half."""
+    """The bundled scenarios beyond the paper's cases: the default I-BTSMC holds x1d = 0,
+    moves 2 m and stops, follows a zero-mean sine 0.5 sin t and backs along x1d = -0.5 t,
+    against Case 1's disturbances behind the row-2 noise (before the radius scale waited for
+    the vehicle to travel, the first two diverged: 348 m and 417 m over their 20 s windows;
+    with the gradient law of the radius scale the last two diverged within 3.5 s). Run to 8 s
+    (the move is over at 6 s), the window the run's second half."""
     from cdvsim.master import run_cmd
     prep = run_cmd.prepare(scenario, None, None, None)
     res = run_cmd.execute(run_cmd.shorten(prep, 8.0), "monolithic")
@@ -761,3 +765,33 @@ def test_the_fast_observer_waits_for_the_vehicle_to_travel(monkeypatch):
     monkeypatch.setattr(cc, "TRAVEL_MIN_SPEED", 0.0)
     c, _ = _station_keeping(300)
     assert c.jump_seen and c.fast_seen          # the gate does the work
+
+
+@pytest.mark.parametrize("kind, bound", [("IBTSMC", 0.01), ("ABTSMC", 0.03)])
+def test_a_set_point_step_is_shaped_again(kind, bound, monkeypatch):
+    """A reference given as set points (x1d steps from 0 to 1 m at t = 1 s, its rates left at
+    0): the step is found (the position moves beyond its rate's integral by more than
+    REF_JUMP) and the prescribed transient starts again from the current state, as from the
+    start, so the 1 m step is taken along it (|e| below the controller's own Case 1 level
+    5.5 s later: 1 cm, A-BTSMC 3 cm (its ideal Case 1 is 1.4 cm); bounded throughout)
+    instead of as a 1 m backstepping error (u = 2.5e4 N.m into the 500 N.m limit: I-BTSMC
+    and A-BTSMC diverged, 347 m / 315 m; I-BC held). Ideal sensors, Case 1's disturbances."""
+    def run():
+        p = pm.PlantParams()
+        c = cc.make_controller(kind, "tuned", 0)
+        x = [0.0] * 6
+        c.reset(0.0, x)
+        worst = 0.0
+        for k in range(6500):
+            t = k * H
+            ref = (0.0 if t < 1.0 else 1.0, 0.0, 0.0)
+            out = c.output(t, x, ref=ref)
+            c.advance(t, H)
+            x = pm.advance(t, x, out["tau_s_used"], H, p, 1)
+            worst = max(worst, abs(x[0] - ref[0]))
+        return x, worst
+    x, worst = run()
+    assert abs(x[0] - 1.0) < bound and worst < 1.1
+    monkeypatch.setattr(cc, "REF_JUMP", math.inf)     # the step not found: the old behaviour
+    x, worst = run()
+    assert not (abs(x[0] - 1.0) < bound and worst < 1.1)

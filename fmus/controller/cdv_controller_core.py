@@ -331,6 +331,11 @@ RADIUS_BIAS_SIGMA = 3.0
 RADIUS_BIAS_BW = 1.0
 RADIUS_DRIFT = 1e-4
 RADIUS_NOISE = 0.05
+#: with shaping_T: a reference whose position moves more than this (m) between two instants
+#: beyond its rate's trapezoidal integral has stepped (a set point): the prescribed transient
+#: starts again from the current state (a consistent reference sampled at 1 ms never comes
+#: near it: x1d'' = 1e5 m/s^2 would be needed; a ramp of 1 m/s given without its rate moves 1 mm)
+REF_JUMP = 0.05
 #: the reference's speed (m/s) from which the vehicle travels: below it est_radius does not
 #: adapt and D10's fast observer does not act.
 #: est_radius: a radius error shows as a cable-deformation error that grows with the travel,
@@ -580,6 +585,8 @@ class Controller:
         self._again = None
         self._t0 = float(t0)
         self._e0 = None     # initial tracking error, fixed at the first output()
+        self._ref_out = None    # (t, x1d, x1d') of the last output()
+        self._ref_prev = None   # the same of the last instant advance() committed
 
     def output(self, t: float, x: Sequence[float],
                ref: Optional[tuple[float, float, float]] = None,
@@ -623,6 +630,13 @@ class Controller:
         ref_d = ref
         T = self.vals["shaping_T"]
         if T > 0.0:
+            prev = self._ref_prev
+            if prev is not None and t > prev[0] and abs(
+                    ref[0] - prev[1] - 0.5 * (t - prev[0]) * (prev[2] + ref[1])) > REF_JUMP:
+                # a step of the reference (a set point, not its rate's integral): the
+                # transient is prescribed again from here, as from the start
+                self._t0, self._e0 = t, None
+            self._ref_out = (t, ref[0], ref[1])
             ref = self._shaped(t, x, ref, T)
         if self.true_chain:
             self.mon["d4_hat"] = self.mon["phi4"] + self.vals["lambda4"] * x[3]
@@ -776,6 +790,7 @@ class Controller:
         if self._last is None:
             raise RuntimeError("advance() before output()")
         self._again = None
+        self._ref_prev = self._ref_out
         self.core.advance(t, dt)
         if self.est is not None:   # the estimate's prior at t + dt, with the torque applied
             if self._radius:       # the scale of this sample's correction (rho moves below)
