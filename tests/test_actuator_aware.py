@@ -42,8 +42,8 @@ def test_act_bw_scales_the_inner_loops_by_the_cascade_rule():
 
 
 @pytest.mark.parametrize("scenario,controller,window,bound", [
-    ("case2_hydraulic", None, (14.5, 15.4), 0.03),     # the 15 s switch: measured 1.37 cm
-    ("case1_realistic", None, (6.0, 7.0), 0.02),       # measured 0.632 cm over [6, 7] s
+    ("case2_hydraulic", None, (14.5, 15.4), 0.03),     # the 15 s switch: measured 1.67 cm
+    ("case1_realistic", None, (6.0, 7.0), 0.02),       # measured 0.285 cm over [6, 7] s
     # A-BTSMC through the winch (diverged before its n_i took act_bw's scale: 1.6e4 cm);
     # measured 3.20 cm (1.97 cm before the radius scale's joint filter, which took away the
     # old scale's share of A-BTSMC's disturbance compensation; A-BTSMC has no targets)
