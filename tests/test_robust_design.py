@@ -792,6 +792,7 @@ def test_a_set_point_step_is_shaped_again(kind, bound, monkeypatch):
         return x, worst
     x, worst = run()
     assert abs(x[0] - 1.0) < bound and worst < 1.1
-    monkeypatch.setattr(cc, "REF_JUMP", math.inf)     # the step not found: the old behaviour
-    x, worst = run()
-    assert not (abs(x[0] - 1.0) < bound and worst < 1.1)
+    if kind == "IBTSMC":      # the step not found: the old behaviour (once: the same lever)
+        monkeypatch.setattr(cc, "REF_JUMP", math.inf)
+        x, worst = run()
+        assert not (abs(x[0] - 1.0) < bound and worst < 1.1)
