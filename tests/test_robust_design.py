@@ -770,15 +770,16 @@ def test_the_fast_observer_waits_for_the_vehicle_to_travel(monkeypatch):
 @pytest.mark.parametrize("kind, bound", [("IBTSMC", 0.01), ("ABTSMC", 0.03)])
 def test_a_set_point_step_is_shaped_again(kind, bound, monkeypatch):
     """A reference given as set points (x1d steps from 0 to 1 m at t = 1 s, its rates left at
-    0): the step is found (the position moves beyond its rate's integral by more than
-    REF_JUMP) and the prescribed transient starts again from the current state, as from the
-    start, so the 1 m step is taken along it (|e| below the controller's own Case 1 level
+    0): the step is found (the rates left at 0 are estimated, ref_rates, and the position
+    moves faster than REF_SPEED; with rates given, beyond their integral by more than
+    REF_JUMP) and the prescribed transient starts again from the shaped reference's course,
+    so the 1 m step is taken along it (|e| below the controller's own Case 1 level
     5.5 s later: 1 cm, A-BTSMC 3 cm (its ideal Case 1 is 1.4 cm); bounded throughout)
     instead of as a 1 m backstepping error (u = 2.5e4 N.m into the 500 N.m limit: I-BTSMC
     and A-BTSMC diverged, 347 m / 315 m; I-BC held). Ideal sensors, Case 1's disturbances."""
-    def run():
+    def run(**overrides):
         p = pm.PlantParams()
-        c = cc.make_controller(kind, "tuned", 0)
+        c = cc.make_controller(kind, "tuned", 0, **overrides)
         x = [0.0] * 6
         c.reset(0.0, x)
         worst = 0.0
@@ -794,5 +795,33 @@ def test_a_set_point_step_is_shaped_again(kind, bound, monkeypatch):
     assert abs(x[0] - 1.0) < bound and worst < 1.1
     if kind == "IBTSMC":      # the step not found: the old behaviour (once: the same lever)
         monkeypatch.setattr(cc, "REF_JUMP", math.inf)
-        x, worst = run()
+        x, worst = run(ref_rates=False)
         assert not (abs(x[0] - 1.0) < bound and worst < 1.1)
+
+
+def test_a_path_given_without_rates_is_tracked():
+    """trajectory_case 0 with x1d_dot and x1d_ddot left at 0 (an importer that connects the
+    position only): the rates are estimated from x1d (ref_rates), so a sine x1d = 0.5 sin t is
+    tracked within 1.5 cm over [4, 8] s (measured 0.80 cm over [5, 20] s behind the row-2
+    noise, `docs/robustness.md`); without the estimate the chain's derivatives see a reference
+    at rest, 12.9 cm. Ideal sensors, Case 1's disturbances; the estimate equals the true rate
+    within 5 %."""
+    def run(**overrides):
+        p = pm.PlantParams()
+        c = cc.make_controller("IBTSMC", "tuned", 0, **overrides)
+        x = [0.0] * 6
+        c.reset(0.0, x)
+        worst = 0.0
+        for k in range(8000):
+            t = k * H
+            out = c.output(t, x, ref=(0.5 * math.sin(t), 0.0, 0.0))
+            c.advance(t, H)
+            x = pm.advance(t, x, out["tau_s_used"], H, p, 1)
+            if t >= 4.0:
+                worst = max(worst, abs(x[0] - 0.5 * math.sin(t)))
+        return c, worst
+    c, worst = run()
+    assert worst < 0.015 and not c._ref_given
+    assert abs(c._ref_obs[1] - 0.5 * math.cos(8.0)) < 0.05 * 0.5
+    _, worst_without = run(ref_rates=False)
+    assert worst_without > 0.05

@@ -105,7 +105,10 @@ PAPER_LEVERS: dict[str, bool] = {"true_chain": False, "exact_derivatives": False
                                  # the paper's blocks, each on as printed (for ablations)
                                  **{name: True for name in (
                                      "use_rbf", "use_robust_term", "use_observer",
-                                     "use_terminal_term", "use_integral")}}
+                                     "use_terminal_term", "use_integral")},
+                                 # (new levers after the others: the FMU's value references
+                                 # of the earlier ones stay)
+                                 "ref_rates": False}
 
 #: tuned = paper + these named deviations (docs/reproduction.md "## Controllers" measures each):
 #: D1 true_chain, D2 exact_derivatives, D4 shaping_T, D5 gains, D6 state estimator (issue 9;
@@ -139,6 +142,9 @@ _TUNED_COMMON = {
     "est_jump": True,
     # D11 (latency identification): the winch sensors' latency, when the user declares none
     "est_delay_id": True,
+    # trajectory_case 0 with the rates of the reference left at 0 (the position only): the
+    # rates estimated from x1d (a sampled path without them was tracked at 12.9 cm)
+    "ref_rates": True,
     # q2 = 0.01 on the vehicle's axis (0.05 before): sensors slower than the controller
     # leave the vehicle's axis to fewer or older samples, and 0.05 made the torque noise
     # 141 / 149 N.m RMS behind a 100 Hz suite with the row-2 noise (0.01: 97 / 120 N.m) and
@@ -253,6 +259,9 @@ LEVER_DOC = {
                 "running mean of its normalised position innovation over est_jump_window, "
                 "less its baseline, above est_jump_level) and raise the vehicle axis' "
                 "disturbance intensity est_q2 by est_jump_q while one lasts (lever)",
+    "ref_rates": "trajectory_case 0 with x1d_dot and x1d_ddot left at 0 (the position only): "
+                 "estimate them from x1d by a third-order observer (a triple pole at "
+                 "-REF_RATE_BW = -10 1/s); a step of x1d (a set point) resets it (lever)",
     "est_delay_id": "with state_estimator and no est_delay declared: identify the winch "
                     "channels' latency online (up to 12 ms) from the measured winch rate's "
                     "increments against the model's of the steps before, and fuse x5, x6 as "
@@ -336,6 +345,14 @@ RADIUS_NOISE = 0.05
 #: starts again from the current state (a consistent reference sampled at 1 ms never comes
 #: near it: x1d'' = 1e5 m/s^2 would be needed; a ramp of 1 m/s given without its rate moves 1 mm)
 REF_JUMP = 0.05
+#: trajectory_case 0 without rates: the bandwidth (rad/s) of the observer that estimates x1d',
+#: x1d'' from x1d (Controller._reference_rates)
+REF_RATE_BW = 10.0
+#: ref_rates: a reference given without rates that moves faster than this (m/s) between two
+#: instants has stepped (a set point; the vehicle's paths move at ~1 m/s, a 1 m step of a table
+#: interpolated over its 5 ms sample at 200 m/s; at 5 m/s a 2 cm step interpolated so went
+#: through the observer as a 4 m/s ramp, and A-BTSMC diverged on the rate's spike)
+REF_SPEED = 3.0
 #: the reference's speed (m/s) from which the vehicle travels: below it est_radius does not
 #: adapt and D10's fast observer does not act.
 #: est_radius: a radius error shows as a cable-deformation error that grows with the travel,
@@ -551,6 +568,7 @@ class Controller:
                                       identify_delay=bool(vals["est_delay_id"]))
         self._do_rate = bool(vals["est_do_rate"]) and self.est is not None
         self._radius = bool(vals["est_radius"]) and self.est is not None
+        self._ref_rates = bool(vals["ref_rates"]) and self.case == 0
         self.rho = 1.0          # est_radius: the angle scale R_true / R
         self._rho_kf = None     # est_radius: (b, P_rr, P_rb, P_bb) of the joint (rho, b) filter
         self._y = None          # the last raw measurement (the estimator's noise monitor)
@@ -587,6 +605,11 @@ class Controller:
         self._e0 = None     # initial tracking error, fixed at the first output()
         self._ref_out = None    # (t, x1d, x1d') of the last output()
         self._ref_prev = None   # the same of the last instant advance() committed
+        self._shaped_out = None   # (t, x1r, x1r', x1r'') the chain tracked at the last
+        self._shaped_last = None  # output(), and at the last committed instant
+        self._e0_from = None      # a restart's (x1r, x1r', x1r'') to shape from, else the state
+        self._ref_given = False   # trajectory_case 0: the importer has given x1d' or x1d''
+        self._ref_obs = None      # [x1d, x1d', x1d''] estimated while they are not given
 
     def output(self, t: float, x: Sequence[float],
                ref: Optional[tuple[float, float, float]] = None,
@@ -608,6 +631,8 @@ class Controller:
             # after reading u): everything before the torque terms is a function of (t, x,
             # ref) and of states that only advance() moves, so only those terms are redone
             return self._outputs(self.core.retorque(tau_s), again[1], again[2], t)
+        if self._ref_rates and not self._ref_given:
+            ref = self._reference_rates(ref)
         y_raw = x
         if self._radius:           # the angles as the nominal radius sees the cables
             r = self.rho
@@ -631,13 +656,31 @@ class Controller:
         T = self.vals["shaping_T"]
         if T > 0.0:
             prev = self._ref_prev
-            if prev is not None and t > prev[0] and abs(
-                    ref[0] - prev[1] - 0.5 * (t - prev[0]) * (prev[2] + ref[1])) > REF_JUMP:
-                # a step of the reference (a set point, not its rate's integral): the
-                # transient is prescribed again from here, as from the start
-                self._t0, self._e0 = t, None
+            if prev is not None and t > prev[0]:
+                if self._ref_rates and not self._ref_given:
+                    # the rates estimated: a step moves faster than any path the vehicle
+                    # follows (a table's step, interpolated over its sample, included)
+                    jump = abs(ref[0] - prev[1]) > REF_SPEED * (t - prev[0])
+                else:
+                    jump = abs(ref[0] - prev[1]
+                               - 0.5 * (t - prev[0]) * (prev[2] + ref[1])) > REF_JUMP
+                if jump:
+                    # a step of the reference (a set point, not its rate's integral): the
+                    # transient is prescribed again from here, starting where the shaped
+                    # reference of the last instant was heading (its value, rate and
+                    # acceleration carried on), so the chain's commands do not jump
+                    sp = self._shaped_last
+                    if sp is not None:
+                        dh_ = t - sp[0]
+                        self._e0_from = (sp[1] + dh_ * (sp[2] + 0.5 * dh_ * sp[3]),
+                                         sp[2] + dh_ * sp[3], sp[3])
+                    self._t0, self._e0 = t, None
+                    if self._ref_rates and not self._ref_given:   # a set point is at rest
+                        self._ref_obs = [ref[0], 0.0, 0.0]
+                        ref = (ref[0], 0.0, 0.0)
             self._ref_out = (t, ref[0], ref[1])
             ref = self._shaped(t, x, ref, T)
+            self._shaped_out = (t, ref[0], ref[1], ref[2])
         if self.true_chain:
             self.mon["d4_hat"] = self.mon["phi4"] + self.vals["lambda4"] * x[3]
         if self._jump_lambda:      # D10: the fast observer while the filter's fast gains act
@@ -672,6 +715,30 @@ class Controller:
                     raise FloatingPointError(f"controller output {k} is not finite at t = {t:.9g} s")
         self._last = (t, x)
         return out
+
+    def _reference_rates(self, ref):
+        """trajectory_case 0 with x1d' and x1d'' left at 0 (an importer that connects the
+        position only: a sampled path, set points): the chain's exact derivatives need the
+        rates, so they are estimated from x1d by a third-order observer with a triple pole at
+        -REF_RATE_BW (zero lag for ramps and parabolas; `_advance_reference_rates`). Once the
+        importer gives a rate that is not 0, the given rates are used from then on."""
+        if ref[1] != 0.0 or ref[2] != 0.0:
+            self._ref_given = True
+            return ref
+        ob = self._ref_obs
+        return ref if ob is None else (ref[0], ob[1], ob[2])
+
+    def _advance_reference_rates(self, x1d: float, dt: float) -> None:
+        """The observer of x1d', x1d'' over one step (forward Euler, REF_RATE_BW dt << 1):
+        p' = v + 3 w e, v' = a + 3 w^2 e, a' = w^3 e, e = x1d - p."""
+        ob = self._ref_obs
+        if ob is None:
+            ob = self._ref_obs = [x1d, 0.0, 0.0]
+        w = REF_RATE_BW
+        e = x1d - ob[0]
+        ob[0] += dt * (ob[1] + 3.0 * w * e)
+        ob[1] += dt * (ob[2] + 3.0 * w * w * e)
+        ob[2] += dt * (w * w * w * e)
 
     def _adapt_radius(self, dt: float) -> None:
         """Lever est_radius: the angle scale rho = R_true / R and the vehicle's slowly varying
@@ -758,9 +825,13 @@ class Controller:
         backstepping errors start at zero and the 1 m initial error is removed along a smooth,
         prescribed transient instead of by a step (e < 1e-5 m for t - t0 > 17 T)."""
         if self._e0 is None:
-            A = x[0] - ref[0]
-            v0 = x[1] - ref[1]
-            a0 = plant.nominal_accelerations(x, 0.0, self.p)[0] - ref[2]
+            if self._e0_from is not None:   # a restart: from the shaped reference's course
+                p0, v0r, a0r = self._e0_from
+                A, v0, a0 = p0 - ref[0], v0r - ref[1], a0r - ref[2]
+            else:                           # the start: from the state (at rest at x(0) = 0)
+                A = x[0] - ref[0]
+                v0 = x[1] - ref[1]
+                a0 = plant.nominal_accelerations(x, 0.0, self.p)[0] - ref[2]
             B = A + v0 * T
             C = 0.5 * (a0 * T * T + 2.0 * B - A)
             self._e0 = (A, B, C)
@@ -791,6 +862,9 @@ class Controller:
             raise RuntimeError("advance() before output()")
         self._again = None
         self._ref_prev = self._ref_out
+        self._shaped_last = self._shaped_out
+        if self._ref_rates and not self._ref_given and self._ref_out is not None:
+            self._advance_reference_rates(self._ref_out[1], dt)
         self.core.advance(t, dt)
         if self.est is not None:   # the estimate's prior at t + dt, with the torque applied
             if self._radius:       # the scale of this sample's correction (rho moves below)
