@@ -53,7 +53,9 @@ def run_master(scenario: str, controller: str, t_end: float, algorithm: str):
     prep = run_cmd.prepare(ROOT / "scenarios" / f"{scenario}.toml", controller)
     sc = dataclasses.replace(prep.bound.scenario, stop_time=t_end, algorithm=algorithm)
     prep.bound = dataclasses.replace(prep.bound, scenario=sc)
-    res = run_cmd.execute(prep, "cosim")
+    # monolithic: the same slave classes and numbers as the FMUs (tests/test_run.py,
+    # test_cosim_equals_monolithic) at less cost; libcosim runs the FMUs themselves
+    res = run_cmd.execute(prep, "monolithic")
     assert res.status == "ok", res.error
     cols = res.columns
     rows = np.array(res.rows, dtype=float)
@@ -112,14 +114,15 @@ def test_libcosim_runs_each_case_and_controller(exported, case, ctrl):
     assert np.max(np.abs(x_lib - x_jac)) <= 1e-8
     # against the project's default (Gauss-Seidel, no delay): the one-step delay of u is a
     # small, bounded perturbation
-    # (measured 2.8 mm at most, Case 2 with I-BTSMC at the 15 s switch, the D7 preset)
+    # (measured 0.31 mm at most, Case 2 with I-BTSMC; 2.8 mm before the radius scale's joint
+    # filter)
     assert np.max(np.abs(x_lib - x_gs)) <= 5e-3
     w = np.arange(n) * 1e-3 >= t_end / 2
     z_lib = np.max(np.abs(lib[("controller", "z1")][:n][w]))
     z_gs = np.max(np.abs(gs[("controller", "z1")][:n][w]))
     assert abs(z_lib - z_gs) <= 1e-3
     if (case, ctrl) == FULL:  # the whole window [10, 20] s was compared (measured: the
-        assert w.sum() >= 10000   # one-step delay costs 0.8 mm, 1.002 cm against 0.922 cm)
+        assert w.sum() >= 10000   # one-step delay costs 0.31 mm, 0.971 cm against 0.940 cm)
 
 
 def test_libcosim_reads_the_ssp_description_like_the_osp_one(exported):
