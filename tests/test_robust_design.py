@@ -618,11 +618,12 @@ def test_a_coarse_encoder_is_counted_with_its_resolution(monkeypatch):
     64 N.m, within the noise rows' 100 N.m (Case 1: 0.127 cm, 50 N.m). Without the floor
     the jump detector also reads the rounding as a step and the run fails (with detection on
     the vehicle's axis only; the floor replaced an earlier guard of the detector that gave
-    the 238 N.m)."""
-    st, err, tau = _quantized_case2(20.0)
+    the 238 N.m). Run to 8 s, the window the second half (measured 1.40 cm at 52 N.m over
+    [4, 8] s; without the floor the run fails before 8 s)."""
+    st, err, tau = _quantized_case2(8.0)
     assert st == "ok" and err < 0.02 and tau < 100.0
     monkeypatch.setattr(se, "RESOLUTION_FLOOR", 0.0)
-    st, err, tau = _quantized_case2(20.0)
+    st, err, tau = _quantized_case2(8.0)
     assert st != "ok" or tau > 150.0      # the floor does the work
 
 
@@ -746,7 +747,8 @@ def test_station_keeping_and_point_to_point_behind_noise(scenario, bound):
     against Case 1's disturbances behind the row-2 noise (before the radius scale waited for
     the vehicle to travel, the first two diverged: 348 m and 417 m over their 20 s windows;
     with the gradient law of the radius scale the last two diverged within 3.5 s). Run to 8 s
-    (the move is over at 6 s), the window the run's second half."""
+    (the move is over at 6 s; the sine's and the ramp's start transient at 4 s), the window
+    the run's second half."""
     from cdvsim.master import run_cmd
     prep = run_cmd.prepare(scenario, None, None, None)
     res = run_cmd.execute(run_cmd.shorten(prep, 8.0), "monolithic")
