@@ -769,6 +769,27 @@ def test_the_fast_observer_waits_for_the_vehicle_to_travel(monkeypatch):
     assert c.jump_seen and c.fast_seen          # the gate does the work
 
 
+def _follow(kind, ref_of, steps, t_from=0.0, **overrides):
+    """kind's tuned controller on an external reference ref_of(t) = (x1d, x1d', x1d'')
+    (trajectory_case 0) from x = 0, ideal sensors, the plant under Case 1's disturbances,
+    `steps` steps of 1 ms: (controller, true state, max |x1 - x1d(t_k)| after each step from
+    t_from on)."""
+    p = pm.PlantParams()
+    c = cc.make_controller(kind, "tuned", 0, **overrides)
+    x = [0.0] * 6
+    c.reset(0.0, x)
+    worst = 0.0
+    for k in range(steps):
+        t = k * H
+        ref = ref_of(t)
+        out = c.output(t, x, ref=ref)
+        c.advance(t, H)
+        x = pm.advance(t, x, out["tau_s_used"], H, p, 1)
+        if t >= t_from:
+            worst = max(worst, abs(x[0] - ref[0]))
+    return c, x, worst
+
+
 @pytest.mark.parametrize("kind, bound", [("IBTSMC", 0.01), ("ABTSMC", 0.03)])
 def test_a_set_point_step_is_shaped_again(kind, bound, monkeypatch):
     """A reference given as set points (x1d steps from 0 to 1 m at t = 1 s, its rates left at
@@ -780,18 +801,8 @@ def test_a_set_point_step_is_shaped_again(kind, bound, monkeypatch):
     instead of as a 1 m backstepping error (u = 2.5e4 N.m into the 500 N.m limit: I-BTSMC
     and A-BTSMC diverged, 347 m / 315 m; I-BC held). Ideal sensors, Case 1's disturbances."""
     def run(**overrides):
-        p = pm.PlantParams()
-        c = cc.make_controller(kind, "tuned", 0, **overrides)
-        x = [0.0] * 6
-        c.reset(0.0, x)
-        worst = 0.0
-        for k in range(6500):
-            t = k * H
-            ref = (0.0 if t < 1.0 else 1.0, 0.0, 0.0)
-            out = c.output(t, x, ref=ref)
-            c.advance(t, H)
-            x = pm.advance(t, x, out["tau_s_used"], H, p, 1)
-            worst = max(worst, abs(x[0] - ref[0]))
+        c, x, worst = _follow(kind, lambda t: (0.0 if t < 1.0 else 1.0, 0.0, 0.0), 6500,
+                              **overrides)
         return x, worst
     x, worst = run()
     assert abs(x[0] - 1.0) < bound and worst < 1.1
@@ -809,18 +820,8 @@ def test_a_path_given_without_rates_is_tracked():
     at rest, 12.9 cm. Ideal sensors, Case 1's disturbances; the estimate equals the true rate
     within 5 %."""
     def run(**overrides):
-        p = pm.PlantParams()
-        c = cc.make_controller("IBTSMC", "tuned", 0, **overrides)
-        x = [0.0] * 6
-        c.reset(0.0, x)
-        worst = 0.0
-        for k in range(8000):
-            t = k * H
-            out = c.output(t, x, ref=(0.5 * math.sin(t), 0.0, 0.0))
-            c.advance(t, H)
-            x = pm.advance(t, x, out["tau_s_used"], H, p, 1)
-            if t >= 4.0:
-                worst = max(worst, abs(x[0] - 0.5 * math.sin(t)))
+        c, _, worst = _follow("IBTSMC", lambda t: (0.5 * math.sin(t), 0.0, 0.0), 8000,
+                              t_from=4.0, **overrides)
         return c, worst
     c, worst = run()
     assert worst < 0.015 and not c._ref_given

@@ -652,33 +652,10 @@ class Controller:
                 else:
                     w4 = 1.0 / (1.0 + (self.est.rate_sigma(1) / s0) ** 2)
                     unc, wts = {2: dh[0], 4: dh[1]}, {2: w2, 4: w4}
+        ref = self._reference_step(t, ref)
         ref_d = ref
         T = self.vals["shaping_T"]
         if T > 0.0:
-            prev = self._ref_prev
-            if prev is not None and t > prev[0]:
-                if self._ref_rates and not self._ref_given:
-                    # the rates estimated: a step moves faster than any path the vehicle
-                    # follows (a table's step, interpolated over its sample, included)
-                    jump = abs(ref[0] - prev[1]) > REF_SPEED * (t - prev[0])
-                else:
-                    jump = abs(ref[0] - prev[1]
-                               - 0.5 * (t - prev[0]) * (prev[2] + ref[1])) > REF_JUMP
-                if jump:
-                    # a step of the reference (a set point, not its rate's integral): the
-                    # transient is prescribed again from here, starting where the shaped
-                    # reference of the last instant was heading (its value, rate and
-                    # acceleration carried on), so the chain's commands do not jump
-                    sp = self._shaped_last
-                    if sp is not None:
-                        dh_ = t - sp[0]
-                        self._e0_from = (sp[1] + dh_ * (sp[2] + 0.5 * dh_ * sp[3]),
-                                         sp[2] + dh_ * sp[3], sp[3])
-                    self._t0, self._e0 = t, None
-                    if self._ref_rates and not self._ref_given:   # a set point is at rest
-                        self._ref_obs = [ref[0], 0.0, 0.0]
-                        ref = (ref[0], 0.0, 0.0)
-            self._ref_out = (t, ref[0], ref[1])
             ref = self._shaped(t, x, ref, T)
             self._shaped_out = (t, ref[0], ref[1], ref[2])
         if self.true_chain:
@@ -715,6 +692,34 @@ class Controller:
                     raise FloatingPointError(f"controller output {k} is not finite at t = {t:.9g} s")
         self._last = (t, x)
         return out
+
+    def _reference_step(self, t, ref):
+        """A step of the reference (a set point, not its rate's integral: x1d moving more
+        than REF_JUMP beyond the trapezoid of its rates since the last instant, or, its rates
+        estimated, faster than REF_SPEED): D4's transient is prescribed again from here,
+        starting where the shaped reference of the last instant was heading (its value, rate
+        and acceleration carried on), so the chain's commands do not jump; estimated rates are
+        set to rest. Records (t, x1d, x1d') for the next instant's test and the rate observer.
+        A function of the inputs and of what advance() committed: output() stays pure."""
+        prev = self._ref_prev
+        estimated = self._ref_rates and not self._ref_given
+        if prev is not None and t > prev[0]:
+            if estimated:   # a step moves faster than any path the vehicle follows
+                jump = abs(ref[0] - prev[1]) > REF_SPEED * (t - prev[0])
+            else:
+                jump = abs(ref[0] - prev[1] - 0.5 * (t - prev[0]) * (prev[2] + ref[1])) > REF_JUMP
+            if jump:
+                sp = self._shaped_last
+                if sp is not None:
+                    h = t - sp[0]
+                    self._e0_from = (sp[1] + h * (sp[2] + 0.5 * h * sp[3]), sp[2] + h * sp[3],
+                                     sp[3])
+                self._t0, self._e0 = t, None
+                if estimated:   # a set point is at rest
+                    self._ref_obs = [ref[0], 0.0, 0.0]
+                    ref = (ref[0], 0.0, 0.0)
+        self._ref_out = (t, ref[0], ref[1])
+        return ref
 
     def _reference_rates(self, ref):
         """trajectory_case 0 with x1d' and x1d'' left at 0 (an importer that connects the
