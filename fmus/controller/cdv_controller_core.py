@@ -108,7 +108,7 @@ PAPER_LEVERS: dict[str, bool] = {"true_chain": False, "exact_derivatives": False
                                      "use_terminal_term", "use_integral")},
                                  # (new levers after the others: the FMU's value references
                                  # of the earlier ones stay)
-                                 "ref_rates": False}
+                                 "ref_rates": False, "sample_rule": False}
 
 #: tuned = paper + these named deviations (docs/reproduction.md "## Controllers" measures each):
 #: D1 true_chain, D2 exact_derivatives, D4 shaping_T, D5 gains, D6 state estimator (issue 9;
@@ -145,6 +145,9 @@ _TUNED_COMMON = {
     # trajectory_case 0 with the rates of the reference left at 0 (the position only): the
     # rates estimated from x1d (a sampled path without them was tracked at 12.9 cm)
     "ref_rates": True,
+    # D13: gains made for the communication step (a longer step than the tuning's 1.67 ms
+    # slows the inner loops and caps the observers; at the scenarios' 1 ms nothing changes)
+    "sample_rule": True,
     # q2 = 0.01 on the vehicle's axis (0.05 before): sensors slower than the controller
     # leave the vehicle's axis to fewer or older samples, and 0.05 made the torque noise
     # 141 / 149 N.m RMS behind a 100 Hz suite with the row-2 noise (0.01: 97 / 120 N.m) and
@@ -262,6 +265,10 @@ LEVER_DOC = {
     "ref_rates": "trajectory_case 0 with x1d_dot and x1d_ddot left at 0 (the position only): "
                  "estimate them from x1d by a third-order observer (a triple pole at "
                  "-REF_RATE_BW = -10 1/s); a step of x1d (a set point) resets it (lever)",
+    "sample_rule": "make the gains for the communication step h (from the first doStep "
+                   "longer than the tuning allows, 1.67 ms for the tuned I-BTSMC): the inner "
+                   "loops scaled so that (tau + lambda) h <= 0.225 (k6 h for I-BC), every "
+                   "observer bandwidth times h <= 1 (lever)",
     "est_delay_id": "with state_estimator and no est_delay declared: identify the winch "
                     "channels' latency online (up to 12 ms) from the measured winch rate's "
                     "increments against the model's of the steps before, and fuse x5, x6 as "
@@ -328,6 +335,17 @@ JUMP_LAMBDA_WEIGHT = 0.05
 #: channel late and declared: 1 ms (0.6, the realistic suite) it helps; 2 ms (1.2) it raised
 #: the RMS torque from 58 to 100 N.m; 3 and 4 ms (1.8, 2.4) diverged (1.47, 1.49 cm without)
 JUMP_LAMBDA_LATENCY = 1.0
+#: D13 sample_rule: the inner loops' bandwidth w_inner (1/s) times the sample period h (s) at
+#: most this (the rule of thumb for a sampled loop with a held command, w h = 0.15-0.5: the
+#: hold's delay h/2 costs w h / 2 rad of phase at the loop's bandwidth); 0.225 keeps the tuned
+#: 45 1/s up to h = 5 ms. Measured (Case 2, I-BTSMC): 10 ms with w h = 0.45 diverged, with
+#: 0.225 1.66 cm
+SAMPLE_SEPARATION = 0.225
+#: D13: every observer bandwidth lambda_i (1/s) times h at most this (the observers are
+#: advanced exactly for held inputs; their estimate feeds the next command): Case 2 at 5 ms
+#: diverged with the jump's lambda2 = 600 (3.0), tracked at 200 (1.0, 0.99 cm); at 50 ms
+#: lambda2 = 100 (5.0) diverged, 20 (1.0) tracked
+SAMPLE_OBSERVER = 1.0
 #: est_radius's joint (rho, b) filter (Controller._adapt_radius): the prior deviation of rho
 #: (the +-20 % a radius may be off), of the disturbance b (m/s^2), b's bandwidth (rad/s: it
 #: follows Case 1's current d2 = sin(t/2) + 1), rho's drift intensity (1/s) and the
@@ -367,6 +385,23 @@ REF_SPEED = 3.0
 TRAVEL_MIN_SPEED = 0.1
 
 
+def _inner_loop(vals: dict, kind: str) -> tuple:
+    """(the gains of the inner loops, their bandwidth w_inner in 1/s): k3 and the last step
+    (tau and lambda, w_inner = tau + lambda; k6 for I-BC), with the robust terms' decay
+    rates (A-BTSMC's n_i, the others' a_i)."""
+    names = ("k3", "k6") if kind == "IBC" else ("k3", "tau", "lambda")
+    names += ("n_i",) if kind == "ABTSMC" else ("a2", "a4", "a6")
+    return names, (vals["k6"] if kind == "IBC" else vals["tau"] + vals["lambda"])
+
+
+def _scale_inner(vals: dict, kind: str, c: float) -> dict:
+    names, _ = _inner_loop(vals, kind)
+    out = dict(vals)
+    for name in names:
+        out[name] = vals[name] * c
+    return out
+
+
 def actuator_scaled(vals: dict, kind: str) -> dict:
     """The gains with the inner loops (k3 and the last step: tau and lambda, k6 for I-BC)
     scaled by c = min(1, ACT_SEPARATION * 2 pi act_bw / w_inner), w_inner = tau + lambda
@@ -381,14 +416,39 @@ def actuator_scaled(vals: dict, kind: str) -> dict:
     bw = vals["act_bw"]
     if bw <= 0.0:
         return vals
-    names = ("k3", "k6") if kind == "IBC" else ("k3", "tau", "lambda")
-    names += ("n_i",) if kind == "ABTSMC" else ("a2", "a4", "a6")
-    w_inner = vals["k6"] if kind == "IBC" else vals["tau"] + vals["lambda"]
-    c = min(1.0, ACT_SEPARATION * 2.0 * math.pi * bw / w_inner)
-    out = dict(vals)
-    for name in names:
-        out[name] = vals[name] * c
+    _, w_inner = _inner_loop(vals, kind)
+    return _scale_inner(vals, kind, min(1.0, ACT_SEPARATION * 2.0 * math.pi * bw / w_inner))
+
+
+def sample_scaled(vals: dict, kind: str, h: float) -> dict:
+    """D13 (lever sample_rule): the gains for a controller sampled every h seconds (its
+    communication step; the command held in between). The inner loops (as `actuator_scaled`
+    names them) scaled by c = min(1, SAMPLE_SEPARATION / (w_inner h)), and every observer
+    bandwidth lambda_i capped at SAMPLE_OBSERVER / h (the vehicle observer's jump factor
+    est_jump_lambda with it: lambda2 est_jump_lambda h <= SAMPLE_OBSERVER). A loop much
+    faster than its sampling sees the hold as a delay of h/2 and the hold of a saturated
+    command as a late reversal: the tuned gains diverged in Case 2 from h = 5 ms (the jump's
+    600 1/s observer) and 10 ms (the 45 1/s inner loop), in Case 1 from 20 ms
+    (docs/robustness.md, "Communication step"). For h up to `sample_free(vals)` (1.67 ms
+    for the tuned I-BTSMC, whose jump observer is the fastest rate): unchanged."""
+    _, w_inner = _inner_loop(vals, kind)
+    c = SAMPLE_SEPARATION / (w_inner * h)
+    out = _scale_inner(vals, kind, c) if c < 1.0 else dict(vals)
+    cap = SAMPLE_OBSERVER / h
+    for name in ("lambda2", "lambda4", "lambda6"):
+        if out[name] > cap:
+            out[name] = cap
+    if out["lambda2"] * out["est_jump_lambda"] > cap:
+        out["est_jump_lambda"] = max(1.0, cap / out["lambda2"])
     return out
+
+
+def sample_free(vals: dict, kind: str) -> float:
+    """The longest sample period (s) for which `sample_scaled` leaves vals unchanged."""
+    _, w_inner = _inner_loop(vals, kind)
+    lam = max(vals["lambda2"] * max(1.0, vals["est_jump_lambda"]), vals["lambda4"],
+              vals["lambda6"])
+    return min(SAMPLE_SEPARATION / w_inner, SAMPLE_OBSERVER / lam)
 
 
 def preset_values(kind: str, preset: str) -> dict:
@@ -535,23 +595,15 @@ class Controller:
                            use_terminal_term=bool(vals["use_terminal_term"]),
                            use_integral=bool(vals["use_integral"]),
                            uncertainty_input=bool(vals["est_do_rate"] and vals["state_estimator"]))
-        spec = _true_spec(self.p) if self.true_chain else _paper_spec(self.p)
-        rbfs = _rbfs(vals, self.true_chain) if opt.estimator == "IE" else None
-        gains = _core_gains(actuator_scaled(vals, kind), self.true_chain)
-        # D10: the vehicle observer's bandwidth raised while a jump of d2 shows (est_jump_lambda),
-        # not behind a vehicle position later than that bandwidth's time constant
-        self._jump_lambda = (vals["state_estimator"] and vals["est_jump"]
-                             and vals["est_jump_lambda"] > 1.0 and opt.estimator == "IE"
-                             and opt.use_observer
-                             and (gains["lambda2"] * vals["est_jump_lambda"] * vals["est_delay1"]
-                                  <= JUMP_LAMBDA_LATENCY))
-        fast = {"lambda2": gains["lambda2"] * vals["est_jump_lambda"]} if self._jump_lambda else None
-        try:   # what determines the chain: the kind, every parameter, the known model
-            key = (kind, tuple(sorted(self.vals.items())), self.p)
-            hash(key)
-        except TypeError:
-            key = None
-        self.core = ChainCore(spec, gains, opt, rbfs, fast_gains=fast, trace_key=key)
+        self._spec = _true_spec(self.p) if self.true_chain else _paper_spec(self.p)
+        self._opt = opt
+        self._rbfs = _rbfs(vals, self.true_chain) if opt.estimator == "IE" else None
+        # D13: the gains for the sample period; until a step longer than h_design arrives, the
+        # preset's (advance() rebuilds the chain for a longer one)
+        self._sample_rule = bool(vals["sample_rule"])
+        self.h_design = sample_free(actuator_scaled(vals, kind), kind)
+        self.sample_note = None   # what the last rebuild for a longer step changed (logged)
+        self.core = self._make_core(None)
         self.est = None
         if vals["state_estimator"]:
             self.est = StateEstimator(self.p, vals["est_sigma_pos"], vals["est_sigma_rate"],
@@ -589,6 +641,64 @@ class Controller:
         self._pick = operator.itemgetter(*pos)
         self._jw = self.core.idx["w"]
 
+    def _make_core(self, h: Optional[float]) -> ChainCore:
+        """The chain with the gains of the parameters (the actuator's scaling, D8) and, for a
+        sample period h (D13; None: the parameters' own), sample_scaled; sets the jump
+        observer's switch (D10) for those gains."""
+        vals, kind, opt = self.vals, self.kind, self._opt
+        g = actuator_scaled(vals, kind)
+        if h is not None:
+            g = sample_scaled(g, kind, h)
+        gains = _core_gains(g, self.true_chain)
+        # D10: the vehicle observer's bandwidth raised while a jump of d2 shows (est_jump_lambda),
+        # not behind a vehicle position later than that bandwidth's time constant
+        self._jump_lambda = (vals["state_estimator"] and vals["est_jump"]
+                             and g["est_jump_lambda"] > 1.0 and opt.estimator == "IE"
+                             and opt.use_observer
+                             and (gains["lambda2"] * g["est_jump_lambda"] * vals["est_delay1"]
+                                  <= JUMP_LAMBDA_LATENCY))
+        fast = {"lambda2": gains["lambda2"] * g["est_jump_lambda"]} if self._jump_lambda else None
+        try:   # what determines the chain: the kind, every parameter, the known model, h
+            key = (kind, tuple(sorted(vals.items())), self.p) + (() if h is None else (h,))
+            hash(key)
+        except TypeError:
+            key = None
+        self._chain_gains = gains
+        return ChainCore(self._spec, gains, opt, self._rbfs, fast_gains=fast, trace_key=key)
+
+    def _resample(self, h: float) -> None:
+        """D13: the chain rebuilt for the sample period h (longer than the gains were made
+        for), its states carried over bumplessly: each observer's d_i_hat = phi_i + lambda_i
+        xi_i and the sliding surface's lambda I keep their values at the last output's state;
+        then the last output() again with the new gains (the command already held over this
+        step was made with the old ones)."""
+        old, old_gains = self.core, self._chain_gains
+        new = self._make_core(h)
+        S = list(old.S)
+        t, x = self._last
+        xi = old._coords(x)
+        for i in range(2, new.n + 1, 2):
+            j = new.idx.get(f"phi{i}")
+            if j is not None:
+                S[j] += (old.lam(i) - new.lam(i)) * xi[i - 1]
+        la, lb = old_gains["lambda"], self._chain_gains["lambda"]
+        if la != lb and lb > 0.0:
+            S[new.idx["I"]] *= la / lb
+        new.S = S
+        new.aux = dict(old.aux)
+        new._tau_prev = old._tau_prev
+        new._dhat_prev, new._dhat_rate = old._dhat_prev, dict(old._dhat_rate)
+        self.core = new
+        c = self._chain_gains["k3"] / old_gains["k3"]
+        self.sample_note = (f"communication step {h:.6g} s: gains made for it (sample_rule, "
+                            f"D13): inner loops x {c:.3g} of before, vehicle observer lambda2 "
+                            f"{self._chain_gains['lambda2']:.4g} 1/s"
+                            + (f" (jump {new._lams[True][2]:.4g} 1/s)" if new._switching
+                               else ", no jump observer"))
+        self.h_design = h
+        self._again = None
+        self.output(*self._last_call)
+
     # -- API ---------------------------------------------------------------------------------
     def reset(self, t0: float, x0: Sequence[float]) -> None:
         self.core.reset(t0, x0)
@@ -624,6 +734,7 @@ class Controller:
                 if not math.isfinite(v):
                     raise ValueError(f"input {name} = {v} is not finite at t = {t:.9g} s")
         x = list(map(float, x))
+        self._last_call = (t, x, ref, tau_s)
         key = (t, x, ref)
         again = self._again
         if again is not None and again[0] == key:
@@ -865,6 +976,8 @@ class Controller:
     def advance(self, t: float, dt: float) -> None:
         if self._last is None:
             raise RuntimeError("advance() before output()")
+        if self._sample_rule and dt > self.h_design:
+            self._resample(dt)
         self._again = None
         self._ref_prev = self._ref_out
         self._shaped_last = self._shaped_out

@@ -204,5 +204,9 @@ class ControllerSlave(fmi.CdvSlave):
     def step(self, t: float, dt: float) -> None:
         self._compute(sample=True)
         self.ctrl.advance(t, dt)
+        note = self.ctrl.sample_note
+        if note is not None:   # D13: the gains were made for a longer step (said once)
+            self.ctrl.sample_note = None
+            self.log(f"{self.instance_name}: at t = {t:.9g} s, {note}", Fmi2Status.ok)
         self._stepped = True
         self._cache_key = None

@@ -1,0 +1,104 @@
+"""D13 (lever sample_rule): the controllers' gains made for the communication step.
+
+A host that steps the loop every 10 ms instead of the scenarios' 1 ms made the tuned I-BTSMC
+diverge in Case 2 (the 45 1/s inner loop and the jump's 600 1/s observer against a held
+command); the rule slows the inner loops and caps the observers for a longer step and leaves
+every step up to `sample_free` (1.67 ms) untouched."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cdvsim.fmus.controller import cdv_controller_core as cc
+from cdvsim.master import loop
+from fmi_helpers import open_fmu
+
+
+def _tuned(kind="IBTSMC"):
+    return cc.preset_values(kind, "tuned")
+
+
+def test_sample_scaled_is_the_rule():
+    v = _tuned()
+    assert cc.sample_free(v, "IBTSMC") == pytest.approx(1.0 / 600.0)   # the jump's 600 1/s
+    assert cc.sample_scaled(v, "IBTSMC", 1e-3) == v                    # nothing at 1 ms
+    g = cc.sample_scaled(v, "IBTSMC", 0.01)
+    # inner loop (tau + lambda) h = 0.225, the same scale on k3 and the robust decays
+    assert (g["tau"] + g["lambda"]) * 0.01 == pytest.approx(cc.SAMPLE_SEPARATION)
+    assert g["k3"] == pytest.approx(7.5) and g["a2"] == pytest.approx(0.05)
+    assert (g["k1"], g["k2"]) == (v["k1"], v["k2"])                    # outer loops kept
+    assert g["lambda2"] == pytest.approx(100.0) and g["est_jump_lambda"] == 1.0
+    g = cc.sample_scaled(v, "IBTSMC", 0.05)
+    assert g["lambda2"] == pytest.approx(20.0) and g["lambda6"] == v["lambda6"]
+    # at 5 ms the inner loop is within the rule; only the jump observer is capped (200 1/s)
+    g = cc.sample_scaled(v, "IBTSMC", 0.005)
+    assert g["tau"] == v["tau"] and g["lambda2"] * g["est_jump_lambda"] == pytest.approx(200.0)
+    # I-BC: its own last step k6 is the inner loop
+    g = cc.sample_scaled(_tuned("IBC"), "IBC", 0.01)
+    assert g["k6"] * 0.01 == pytest.approx(cc.SAMPLE_SEPARATION)
+    # after the actuator's scaling (D8) the inner loop is slower: less left to scale
+    w = dict(v, act_bw=24.8)
+    assert cc.sample_scaled(cc.actuator_scaled(w, "IBTSMC"), "IBTSMC", 0.01)["tau"] == \
+        pytest.approx(cc.actuator_scaled(w, "IBTSMC")["tau"])
+
+
+def _error(res, t0=10.0):
+    """max |x1 - x1d| (the true error) over [t0, end]; inf when the run failed."""
+    if not math.isnan(res["failed_at"]):
+        return math.inf
+    m = res["t"] >= t0 - 1e-9
+    return float(np.max(np.abs(res["x"][m, 0] - res["ref"][m, 0])))
+
+
+@pytest.mark.parametrize("case,h,bound", [(2, 0.01, 0.02), (1, 0.02, 0.002)])
+def test_a_longer_communication_step_tracks(case, h, bound):
+    """Case 2 at 10 ms (measured 1.66 cm) and Case 1 at 20 ms (0.073 cm) track with the rule
+    and diverge without it (the run's error then exceeds 1 m, or the run fails)."""
+    with_rule = loop.simulate_closed_loop("IBTSMC", "tuned", case, h=h)
+    assert _error(with_rule) <= bound
+    without = loop.simulate_closed_loop("IBTSMC", "tuned", case, h=h, sample_rule=False)
+    assert _error(without) > 1.0
+
+
+def test_the_rebuild_is_bumpless():
+    """At the first 50 ms step after 1 ms steps (lambda2 100 -> 20 1/s, lambda 30 -> 3 1/s):
+    the observers' d_i_hat and the sliding surface's lambda I keep their values at the state
+    of the last output."""
+    c = cc.make_controller("IBTSMC", "tuned", 2)
+    x = [0.0] * 6
+    c.reset(0.0, x)
+    for k in range(300):   # some state in every observer and in the integral
+        x = [0.01 * k * 1e-3, 0.01, 0.0, 0.0, 0.001 * k * 1e-3, 0.001]
+        c.output(k * 1e-3, x)
+        c.advance(k * 1e-3, 1e-3)
+    t = 0.3
+    c.output(t, x)
+    core = c.core
+    xi = core._coords(c._last[1])
+
+    def dhat(cr):
+        return {i: cr.S[cr.idx[f"phi{i}"]] + cr.lam(i) * xi[i - 1] for i in (2, 4)}
+    before, lam_i = dhat(core), c._chain_gains["lambda"] * core.S[core.idx["I"]]
+    c._resample(0.05)
+    assert c.core is not core and c.h_design == 0.05
+    assert c._chain_gains["lambda"] == pytest.approx(3.0) and c.core.lam(2) == pytest.approx(20.0)
+    after = dhat(c.core)
+    assert after == pytest.approx(before, rel=1e-12, abs=1e-12)
+    assert c._chain_gains["lambda"] * c.core.S[c.core.idx["I"]] == pytest.approx(lam_i, rel=1e-12)
+    assert "inner loops x 0.1 " in c.sample_note
+
+
+def test_the_fmu_says_what_it_changed(fmu_dir):
+    """The FMU logs the rebuild once, at the first step longer than its gains allow; at 1 ms
+    it says nothing."""
+    f = open_fmu(fmu_dir / "IBTSMC.fmu", instance="sampled", start={"trajectory_case": 2})
+    for k in range(3):
+        f.slave.doStep(currentCommunicationPoint=k * 1e-3, communicationStepSize=1e-3)
+    assert "sample_rule" not in f.messages()
+    for k in range(3):
+        f.slave.doStep(currentCommunicationPoint=3e-3 + k * 0.01, communicationStepSize=0.01)
+    log = f.messages()
+    assert log.count("sample_rule") == 1 and "communication step 0.01 s" in log
+    f.close()
