@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from . import build, metrics
@@ -68,10 +68,19 @@ class BuildError(RuntimeError):
 
 
 def prepare(scenario: str | Path, controller: str | None = None, preset: str | None = None,
-            sets: list[str] | None = None) -> Prepared:
+            sets: list[str] | None = None, step_size: float | None = None) -> Prepared:
+    """The scenario loaded, overridden (--controller, --preset, --set; `step_size`: another
+    communication step, s, that divides the run) and bound to its FMUs' variables."""
     from .slaves import load_fmu, variables_from_model_description
 
     sc = apply_overrides(load_scenario(find_scenario(scenario)), controller, preset, sets)
+    if step_size is not None:
+        span = sc.stop_time - sc.start_time
+        n = round(span / step_size)
+        if not (step_size > 0.0) or n < 1 or abs(n * step_size - span) > 1e-9 * max(1.0, abs(sc.stop_time)):
+            raise ScenarioError(f"{sc.path}: step size {step_size} s does not divide "
+                                f"stop_time - start_time = {span} s")
+        sc = replace(sc, step_size=float(step_size))
     fmus = resolve_fmus(sc)
     variables = {}
     for inst, p in fmus.items():

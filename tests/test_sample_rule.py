@@ -38,10 +38,13 @@ def test_sample_scaled_is_the_rule():
     # I-BC: its own last step k6 is the inner loop
     g = cc.sample_scaled(_tuned("IBC"), "IBC", 0.01)
     assert g["k6"] * 0.01 == pytest.approx(cc.SAMPLE_SEPARATION)
-    # after the actuator's scaling (D8) the inner loop is slower: less left to scale
-    w = dict(v, act_bw=24.8)
-    assert cc.sample_scaled(cc.actuator_scaled(w, "IBTSMC"), "IBTSMC", 0.01)["tau"] == \
-        pytest.approx(cc.actuator_scaled(w, "IBTSMC")["tau"])
+    # through an actuator (D8) its lag shares the budget with the hold's: the 24.8 Hz winch's
+    # 15.6 1/s inner loop is kept at 1 ms and slowed at 10 ms, (h/2 + 1/(2 pi bw)) w = 0.1125
+    w = cc.actuator_scaled(dict(v, act_bw=24.8), "IBTSMC")
+    assert cc.sample_scaled(w, "IBTSMC", 1e-3) == w and cc.sample_free(w, "IBTSMC") > 1.5e-3
+    g = cc.sample_scaled(w, "IBTSMC", 0.01)
+    lag = 0.005 + 1.0 / (2.0 * math.pi * 24.8)
+    assert (g["tau"] + g["lambda"]) * lag == pytest.approx(0.5 * cc.SAMPLE_SEPARATION)
 
 
 def _error(res, t0=10.0):
@@ -60,6 +63,22 @@ def test_a_longer_communication_step_tracks(case, h, bound):
     assert _error(with_rule) <= bound
     without = loop.simulate_closed_loop("IBTSMC", "tuned", case, h=h, sample_rule=False)
     assert _error(without) > 1.0
+
+
+def test_a_declared_sample_period_makes_the_first_command_too():
+    """sample_period = h: the gains for h from the first command on. At 50 ms the command
+    held over the first step decides: with the preset's gains it is 710 N.m (saturated for
+    50 ms) and Case 1 diverges; declared it is 234 N.m and Case 1 tracks (0.22 cm)."""
+    u0 = {}
+    for sp in (0.0, 0.05):
+        c = cc.make_controller("IBTSMC", "tuned", 1, sample_period=sp)
+        c.reset(0.0, [0.0] * 6)
+        u0[sp] = c.output(0.0, [0.0] * 6)["u"]
+    assert u0[0.0] == pytest.approx(709.6, abs=0.1) and u0[0.05] == pytest.approx(234.4, abs=0.1)
+    assert _error(loop.simulate_closed_loop("IBTSMC", "tuned", 1, h=0.05,
+                                            sample_period=0.05)) <= 0.005
+    with pytest.raises(ValueError, match="sample_period"):
+        cc.make_controller("IBTSMC", "tuned", 1, sample_period=-1e-3)
 
 
 def test_the_rebuild_is_bumpless():

@@ -94,6 +94,9 @@ PAPER_GAINS: dict[str, float] = {
     # est_jump_lambda
     "est_jump_q": 100.0, "est_jump_level": 5.0, "est_jump_window": 0.02, "est_jump_hold": 0.2,
     "est_jump_lambda": 6.0,
+    # D13 (lever sample_rule): the controller's sample period declared, s (0 = the
+    # communication step, known from the first doStep on)
+    "sample_period": 0.0,
 }
 PAPER_LEVERS: dict[str, bool] = {"true_chain": False, "exact_derivatives": False,
                                  "sampled_do_rate": False, "clamp_integral": False, "aw_start": False,
@@ -177,7 +180,7 @@ _POSITIVE = {"k1", "k2", "k3", "k4", "k5", "k6", "lambda", "tau", "sigma", "Psi"
              "est_jump_level", "est_jump_window", "est_jump_hold"}
 #: gains that must be >= 0
 _NONNEGATIVE = ("leakage", "shaping_T", "act_bw", "est_q_acc", "est_q2", "est_q4", "est_q6",
-                "est_radius_rate",
+                "est_radius_rate", "sample_period",
                 *(f"est_delay{_i}" for _i in range(1, 7)))
 
 GAIN_DOC = {
@@ -281,6 +284,10 @@ GAIN_DOC.update({
               "torque source, eq. 2): with act_bw > 0 the inner loops (k3 and the last step's "
               "tau, lambda, or k6 for I-BC; the robust terms' decay rates a_i, n_i) are scaled down "
               "so that their bandwidth stays at most ACT_SEPARATION = 1/10 of the actuator's",
+    "sample_period": "with sample_rule: the period at which the host steps the controller, s "
+                     "(its communication step): the gains are made for it from the start, "
+                     "the first command included; 0 = from the first doStep on (the command "
+                     "held over the first step is made with the preset's gains)",
     "est_sigma_pos": "state estimator: design noise (per sample) of the measured positions "
                      "x1 (m), x3, x5 (rad)",
     "est_sigma_rate": "state estimator: design noise (per sample) of the measured rates "
@@ -337,9 +344,10 @@ JUMP_LAMBDA_WEIGHT = 0.05
 JUMP_LAMBDA_LATENCY = 1.0
 #: D13 sample_rule: the inner loops' bandwidth w_inner (1/s) times the sample period h (s) at
 #: most this (the rule of thumb for a sampled loop with a held command, w h = 0.15-0.5: the
-#: hold's delay h/2 costs w h / 2 rad of phase at the loop's bandwidth); 0.225 keeps the tuned
-#: 45 1/s up to h = 5 ms. Measured (Case 2, I-BTSMC): 10 ms with w h = 0.45 diverged, with
-#: 0.225 1.66 cm
+#: hold's delay h/2 costs w h / 2 rad of phase at the loop's bandwidth; through an actuator
+#: its lag 1 / (2 pi act_bw) is added to h/2 within the same w h / 2); 0.225 keeps the tuned
+#: 45 1/s up to h = 5 ms, and through the 24.8 Hz winch the scaled 15.6 1/s up to 1.6 ms.
+#: Measured (Case 2, I-BTSMC): 10 ms with w h = 0.45 diverged, with 0.225 1.66 cm
 SAMPLE_SEPARATION = 0.225
 #: D13: every observer bandwidth lambda_i (1/s) times h at most this (the observers are
 #: advanced exactly for held inputs; their estimate feeds the next command): Case 2 at 5 ms
@@ -420,19 +428,30 @@ def actuator_scaled(vals: dict, kind: str) -> dict:
     return _scale_inner(vals, kind, min(1.0, ACT_SEPARATION * 2.0 * math.pi * bw / w_inner))
 
 
+def _sample_lag(vals: dict, h: float) -> float:
+    """The lag (s) that D13 budgets: the hold's h/2 plus the actuator's time constant
+    1 / (2 pi act_bw) (0 for the ideal torque source)."""
+    bw = vals["act_bw"]
+    return 0.5 * h + (1.0 / (2.0 * math.pi * bw) if bw > 0.0 else 0.0)
+
+
 def sample_scaled(vals: dict, kind: str, h: float) -> dict:
     """D13 (lever sample_rule): the gains for a controller sampled every h seconds (its
-    communication step; the command held in between). The inner loops (as `actuator_scaled`
-    names them) scaled by c = min(1, SAMPLE_SEPARATION / (w_inner h)), and every observer
-    bandwidth lambda_i capped at SAMPLE_OBSERVER / h (the vehicle observer's jump factor
-    est_jump_lambda with it: lambda2 est_jump_lambda h <= SAMPLE_OBSERVER). A loop much
-    faster than its sampling sees the hold as a delay of h/2 and the hold of a saturated
+    communication step; the command held in between); `vals` as `actuator_scaled` returns
+    them. The inner loops (as `actuator_scaled` names them) scaled by c = min(1, w_max /
+    w_inner), w_max = (SAMPLE_SEPARATION / 2) / (h/2 + 1 / (2 pi act_bw)): the phase that the
+    hold's delay h/2 and the actuator's lag cost at the loop's bandwidth kept within
+    SAMPLE_SEPARATION / 2 rad (for the ideal actuator w_inner h <= SAMPLE_SEPARATION); every
+    observer bandwidth lambda_i capped at SAMPLE_OBSERVER / h (the vehicle observer's jump
+    factor est_jump_lambda with it: lambda2 est_jump_lambda h <= SAMPLE_OBSERVER). A loop
+    much faster than its sampling sees the hold as a delay and the hold of a saturated
     command as a late reversal: the tuned gains diverged in Case 2 from h = 5 ms (the jump's
-    600 1/s observer) and 10 ms (the 45 1/s inner loop), in Case 1 from 20 ms
-    (docs/robustness.md, "Communication step"). For h up to `sample_free(vals)` (1.67 ms
-    for the tuned I-BTSMC, whose jump observer is the fastest rate): unchanged."""
+    600 1/s observer) and 10 ms (the 45 1/s inner loop), in Case 1 from 20 ms, through the
+    24.8 Hz winch in Case 2 at 10 ms (docs/robustness.md, "Communication step"). For h up
+    to `sample_free(vals)` (1.67 ms for the tuned I-BTSMC, whose jump observer is the
+    fastest rate; 1.6 ms through the winch): unchanged."""
     _, w_inner = _inner_loop(vals, kind)
-    c = SAMPLE_SEPARATION / (w_inner * h)
+    c = 0.5 * SAMPLE_SEPARATION / (_sample_lag(vals, h) * w_inner)
     out = _scale_inner(vals, kind, c) if c < 1.0 else dict(vals)
     cap = SAMPLE_OBSERVER / h
     for name in ("lambda2", "lambda4", "lambda6"):
@@ -444,11 +463,13 @@ def sample_scaled(vals: dict, kind: str, h: float) -> dict:
 
 
 def sample_free(vals: dict, kind: str) -> float:
-    """The longest sample period (s) for which `sample_scaled` leaves vals unchanged."""
+    """The longest sample period (s) for which `sample_scaled` leaves vals (as
+    `actuator_scaled` returns them) unchanged."""
     _, w_inner = _inner_loop(vals, kind)
     lam = max(vals["lambda2"] * max(1.0, vals["est_jump_lambda"]), vals["lambda4"],
               vals["lambda6"])
-    return min(SAMPLE_SEPARATION / w_inner, SAMPLE_OBSERVER / lam)
+    h_inner = 2.0 * (0.5 * SAMPLE_SEPARATION / w_inner - _sample_lag(vals, 0.0))
+    return max(0.0, min(h_inner, SAMPLE_OBSERVER / lam))
 
 
 def preset_values(kind: str, preset: str) -> dict:
@@ -603,7 +624,12 @@ class Controller:
         self._sample_rule = bool(vals["sample_rule"])
         self.h_design = sample_free(actuator_scaled(vals, kind), kind)
         self.sample_note = None   # what the last rebuild for a longer step changed (logged)
-        self.core = self._make_core(None)
+        h0 = vals["sample_period"]
+        if self._sample_rule and h0 > self.h_design:   # declared: the gains for it at once
+            self.core = self._make_core(h0)
+            self.h_design = h0
+        else:
+            self.core = self._make_core(None)
         self.est = None
         if vals["state_estimator"]:
             self.est = StateEstimator(self.p, vals["est_sigma_pos"], vals["est_sigma_rate"],

@@ -1,0 +1,69 @@
+"""The controllers at other communication steps than the scenarios' 1 ms (D13, sample_rule):
+docs/robustness.md's "Communication step" table.
+
+Each bundled scenario run with its step_size replaced by h (the sensors keep sampling at their
+own periods; the command is held over h), monolithic, the default (tuned) preset: with the
+rule as it comes (the gains made for h from the first doStep on), with h declared
+(`--set controller.sample_period=h`: from the first command on) and without the rule
+(`--set controller.sample_rule=false`); the TRUE error max |plant.x1 - x1d| over the
+scenario's window in cm, "diverged" when a run fails or errs by more than 1 m.
+
+    python docs/tools/step_grid.py [--workers 2] [--steps 0.001,0.005,0.01,0.02,0.05]
+"""
+from __future__ import annotations
+
+import argparse
+import math
+from multiprocessing import Pool
+
+from cdvsim.master import run_cmd
+
+SCENARIOS = ("case1", "case2", "case1_sensors", "case2_sensors", "point_to_point_sensors",
+             "case1_hydraulic", "case2_hydraulic", "case1_realistic", "case2_realistic")
+CONTROLLERS = ("IBTSMC", "ABTSMC", "IBC")
+DIVERGED = 1.0   # m, as `cdvsim robustness` counts a diverged run
+
+
+def cell(job):
+    scenario, controller, h, rule = job
+    sets = {"default": [], "declared": [f"controller.sample_period={h!r}"],
+            "off": ["controller.sample_rule=false"]}[rule]
+    prep = run_cmd.prepare(scenario, controller, None, sets, step_size=h)
+    res = run_cmd.execute(prep, mode="monolithic")
+    e = run_cmd.summary(prep, res, "monolithic")["errors"]["x1_true"]["max_abs"]
+    if res.status != "ok" or e is None or not math.isfinite(e) or e > DIVERGED:
+        return job, None
+    return job, e
+
+
+def _fmt(e) -> str:
+    return "diverged" if e is None else f"{100 * e:.3g}"
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--steps", default="0.001,0.005,0.01,0.02,0.05")
+    a = ap.parse_args(argv)
+    hs = [float(v) for v in a.steps.split(",")]
+    jobs = [(s, c, h, rule) for s in SCENARIOS for c in CONTROLLERS for h in hs
+            for rule in (("default",) if h <= 1e-3 else ("default", "declared", "off"))]
+    with Pool(a.workers) as pool:
+        out = dict(pool.imap_unordered(cell, jobs))
+    print("max |x1 - x1d| in cm over each scenario's window: the rule as it comes / h declared "
+          "(the rule off)\n")
+    head = ["scenario", "controller"] + [f"{1000 * h:g} ms" for h in hs]
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    for s in SCENARIOS:
+        for c in CONTROLLERS:
+            row = [s, c]
+            for h in hs:
+                on = _fmt(out[(s, c, h, "default")])
+                row.append(on if h <= 1e-3 else f"{on} / {_fmt(out[(s, c, h, 'declared')])} "
+                           f"({_fmt(out[(s, c, h, 'off')])})")
+            print("| " + " | ".join(row) + " |")
+
+
+if __name__ == "__main__":
+    main()
