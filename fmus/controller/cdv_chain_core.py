@@ -494,7 +494,7 @@ class ChainCore:
             dl = S[idx[f"delta{i}"]]
             dh = S[idx[f"phi{i}"]] + G[f"lambda{i}"] * xi[i - 1] if opt.use_observer else 0.0
             dhat[i] = dh
-            robust = (dl * dl * z / (abs(dl * z) + G[f"c{i}"] * ad.exp(-G[f"a{i}"] * t))
+            robust = (dl * dl * z / (abs(dl * z) + self._layer(G[f"c{i}"] * ad.exp(-G[f"a{i}"] * t), dl))
                       if opt.use_robust_term else 0.0)
             IE[i] = yW + eps + dh + robust
             est[i] = yW + dh   # the observer's own model of Delta f_i + d_i, (23)
@@ -508,11 +508,22 @@ class ChainCore:
         else:
             j = idx[f"phat{i}"]
             ph = S[j]
-            IE[i] = ph * ph * z / (ph * abs(z) + G["tau_i"] * ad.exp(-G["n_i"] * t))
+            IE[i] = ph * ph * z / (ph * abs(z) + self._layer(G["tau_i"] * ad.exp(-G["n_i"] * t), ph))
             est[i] = IE[i]
             dhat[i] = IE[i]
             ynet[i] = 0.0
             rates[j] = G["r_i"] * abs(z) - leak * ph
+
+    def _layer(self, layer, gain):
+        """The boundary layer of a robust term gain^2 z / (|gain z| + layer): the decaying
+        layer as printed, and with the gain "slope_max" (D13, 1/s) at least gain^2 /
+        slope_max, so that the term's slope at z = 0, gain^2 / layer, stays within what the
+        sampled loop realises (as the layer vanishes the term becomes gain sign(z): A-BTSMC's
+        slope grew as e^{n_i t}, passed ~600 1/s at 40 s of Case 1 and the loop diverged)."""
+        kmax = self.G.get("slope_max")
+        if kmax is None:
+            return layer
+        return layer + ad.pos(gain * gain / kmax - layer)
 
     def _D(self, ctx, i, rates, est, zu, alpha_prev):
         """The term standing for alpha_{i-1}' in step i (i >= 3)."""

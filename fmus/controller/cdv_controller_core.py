@@ -270,8 +270,10 @@ LEVER_DOC = {
                  "-REF_RATE_BW = -10 1/s); a step of x1d (a set point) resets it (lever)",
     "sample_rule": "make the gains for the communication step h (from the first doStep "
                    "longer than the tuning allows, 1.67 ms for the tuned I-BTSMC): the inner "
-                   "loops scaled so that (tau + lambda) h <= 0.225 (k6 h for I-BC), every "
-                   "observer bandwidth times h <= 1 (lever)",
+                   "loops scaled so that (tau + lambda) h <= 0.225 (k6 h for I-BC; with an "
+                   "actuator its lag shares that budget), every observer bandwidth times h "
+                   "<= 1, and the robust terms' slope at z = 0 at most the inner loop's "
+                   "bandwidth (their layer no thinner; lever)",
     "est_delay_id": "with state_estimator and no est_delay declared: identify the winch "
                     "channels' latency online (up to 12 ms) from the measured winch rate's "
                     "increments against the model's of the steps before, and fuse x5, x6 as "
@@ -676,6 +678,8 @@ class Controller:
         if h is not None:
             g = sample_scaled(g, kind, h)
         gains = _core_gains(g, self.true_chain)
+        if self._sample_rule:   # D13: a robust term's slope at z = 0 at most the inner loop's
+            gains["slope_max"] = _inner_loop(g, kind)[1]   # bandwidth (as scaled for h, D8)
         # D10: the vehicle observer's bandwidth raised while a jump of d2 shows (est_jump_lambda),
         # not behind a vehicle position later than that bandwidth's time constant
         self._jump_lambda = (vals["state_estimator"] and vals["est_jump"]
