@@ -68,19 +68,23 @@ class BuildError(RuntimeError):
 
 
 def prepare(scenario: str | Path, controller: str | None = None, preset: str | None = None,
-            sets: list[str] | None = None, step_size: float | None = None) -> Prepared:
-    """The scenario loaded, overridden (--controller, --preset, --set; `step_size`: another
-    communication step, s, that divides the run) and bound to its FMUs' variables."""
+            sets: list[str] | None = None, step_size: float | None = None,
+            stop_time: float | None = None) -> Prepared:
+    """The scenario loaded, overridden (--controller, --preset, --set; `step_size`, `stop_time`:
+    another communication step or end, s, the step dividing the run) and bound to its FMUs'
+    variables."""
     from .slaves import load_fmu, variables_from_model_description
 
     sc = apply_overrides(load_scenario(find_scenario(scenario)), controller, preset, sets)
-    if step_size is not None:
-        span = sc.stop_time - sc.start_time
-        n = round(span / step_size)
-        if not (step_size > 0.0) or n < 1 or abs(n * step_size - span) > 1e-9 * max(1.0, abs(sc.stop_time)):
-            raise ScenarioError(f"{sc.path}: step size {step_size} s does not divide "
+    if step_size is not None or stop_time is not None:
+        h = sc.step_size if step_size is None else float(step_size)
+        t1 = sc.stop_time if stop_time is None else float(stop_time)
+        span = t1 - sc.start_time
+        n = round(span / h) if h > 0.0 else 0
+        if n < 1 or abs(n * h - span) > 1e-9 * max(1.0, abs(t1)):
+            raise ScenarioError(f"{sc.path}: step size {h} s does not divide "
                                 f"stop_time - start_time = {span} s")
-        sc = replace(sc, step_size=float(step_size))
+        sc = replace(sc, step_size=h, stop_time=t1)
     fmus = resolve_fmus(sc)
     variables = {}
     for inst, p in fmus.items():

@@ -137,3 +137,14 @@ def test_a_robust_terms_slope_stays_within_the_inner_loop():
     assert _error(with_cap) <= 0.01
     without = loop.simulate_closed_loop("ABTSMC", "tuned", 1, n_i=0.8, sample_rule=False)
     assert _error(without) > 1.0
+
+
+def test_prepare_takes_another_step_or_end():
+    """run_cmd.prepare(step_size=, stop_time=) (docs/tools' grids): the scenario with another
+    communication step or end; a step that does not divide the run is refused by name."""
+    from cdvsim.master import run_cmd
+    from cdvsim.master.scenario import ScenarioError
+    prep = run_cmd.prepare("case1", step_size=0.01, stop_time=30.0)
+    assert (prep.scenario.step_size, prep.scenario.stop_time, prep.scenario.n_steps) == (0.01, 30.0, 3000)
+    with pytest.raises(ScenarioError, match="step size 0.007 s does not divide"):
+        run_cmd.prepare("case1", step_size=0.007)

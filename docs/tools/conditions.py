@@ -1,0 +1,94 @@
+"""Two conditions of docs/robustness.md that no table row covers: runs longer than the
+paper's 20 s, and a winch weaker than the paper's 500 N.m.
+
+    python docs/tools/conditions.py [--workers 2]
+
+Long runs: Case 1 (x1d = 1 + t) to 100 s, ideal and behind the row-2 noise, the default
+presets; max |plant.x1 - x1d| over [10, 20], [20, 40], [40, 60] and [60, 100] s in cm, and the
+same with D13 off (`controller.sample_rule=false`: the robust terms' layer as printed).
+(Case 2's reference is a parabola after 15 s: extended past 20 s it reverses and runs back
+at up to 8 m/s, not a path; it is not run.)
+
+Weaker winch: Case 2 with the plant's torque limit tau_max = 300 and 200 N.m, the controller
+told (`controller.tau_m`) or not; max |plant.x1 - x1d| over [10, 20] s in cm, "diverged" when
+a run fails or errs by more than 1 m; and I-BTSMC at 300 N.m with the levers that were tried.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+from multiprocessing import Pool
+
+import numpy as np
+
+from cdvsim.master import run_cmd
+
+CONTROLLERS = ("IBTSMC", "ABTSMC", "IBC")
+WINDOWS = ((10.0, 20.0), (20.0, 40.0), (40.0, 60.0), (60.0, 100.0))
+DIVERGED = 1.0
+
+
+def errors(job):
+    """(job, [max |x1 - x1d| (m) per window that the run covers], status)."""
+    scenario, controller, sets, t_end = job
+    prep = run_cmd.prepare(scenario, controller, None, list(sets), stop_time=t_end)
+    res = run_cmd.execute(prep, mode="monolithic")
+    t = np.asarray(res.times)
+    if res.status != "ok" or len(t) < 2:
+        return job, None, res.status
+    ref = run_cmd.reference_of(prep)
+    e = np.asarray(res.rows)[:, res.columns.index("plant.x1")] - np.array([ref(v) for v in t])
+    out = []
+    for t0, t1 in WINDOWS:
+        m = (t >= t0 - 1e-9) & (t <= t1 + 1e-9)
+        if t1 <= t_end + 1e-9 and m.any():
+            out.append(float(np.max(np.abs(e[m]))))
+    return job, out, res.status
+
+
+def _cm(e) -> str:
+    return "diverged" if e is None or not math.isfinite(e) or e > DIVERGED else f"{100 * e:.3g}"
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--workers", type=int, default=2)
+    a = ap.parse_args(argv)
+    long_jobs = [(s, c, r, 100.0) for s in ("case1", "case1_sensors") for c in CONTROLLERS
+                 for r in ((), ("controller.sample_rule=false",))]
+    weak = [(), ("plant.tau_max=300",), ("plant.tau_max=300", "controller.tau_m=300"),
+            ("plant.tau_max=200", "controller.tau_m=200")]
+    weak_jobs = [(s, c, w, 20.0) for s in ("case2", "case2_sensors") for c in CONTROLLERS for w in weak]
+    levers = [("controller.clamp_integral=true",), ("controller.lambda=10",),
+              ("controller.act_bw=40",), ("controller.aw_start=true",),
+              ("controller.est_jump_lambda=1",)]
+    lever_jobs = [("case2", "IBTSMC", ("plant.tau_max=300", "controller.tau_m=300") + lv, 20.0)
+                  for lv in levers] + [("case2", "IBTSMC", lv, 20.0) for lv in levers]
+    with Pool(a.workers) as pool:
+        out = {job: (e, st) for job, e, st in pool.imap_unordered(errors, long_jobs + weak_jobs
+                                                                      + lever_jobs)}
+    print("Case 1 to 100 s, max |x1 - x1d| in cm per window (D13 off in the second line):\n")
+    print("| scenario | controller | D13 | " + " | ".join(f"[{a:g}, {b:g}] s" for a, b in WINDOWS) + " |")
+    print("|---|---|---|" + "---|" * len(WINDOWS))
+    for job in long_jobs:
+        e, _ = out[job]
+        cells = [_cm(v) for v in (e or [None] * len(WINDOWS))]
+        print(f"| {job[0]} | {job[1]} | {'off' if job[2] else 'on'} | " + " | ".join(cells) + " |")
+    print("\nCase 2 through a weaker winch, max |x1 - x1d| over [10, 20] s in cm:\n")
+    print("| scenario | controller | 500 N.m | 300 N.m, not told | 300 N.m, told | 200 N.m, told |")
+    print("|---|---|---|---|---|---|")
+    for s in ("case2", "case2_sensors"):
+        for c in CONTROLLERS:
+            cells = [_cm((out[(s, c, w, 20.0)][0] or [None])[0]) for w in weak]
+            print(f"| {s} | {c} | " + " | ".join(cells) + " |")
+    print("\nI-BTSMC, Case 2, ideal sensors, with one lever set: at 300 N.m (told) / at 500 N.m:\n")
+    print("| lever | 300 N.m | 500 N.m |")
+    print("|---|---|---|")
+    for lv in levers:
+        a300 = (out[("case2", "IBTSMC", ("plant.tau_max=300", "controller.tau_m=300") + lv, 20.0)][0] or [None])[0]
+        a500 = (out[("case2", "IBTSMC", lv, 20.0)][0] or [None])[0]
+        print(f"| `{' '.join(lv)}` | {_cm(a300)} | {_cm(a500)} |")
+
+
+if __name__ == "__main__":
+    main()
