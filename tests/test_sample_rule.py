@@ -128,15 +128,16 @@ def test_a_robust_terms_slope_stays_within_the_inner_loop():
     layer vanishes; its slope at z = 0 grew as e^{n_i t} and Case 1 diverged after 40 s (41 s
     ideal, 28 s behind the row-2 noise). D13 keeps the layer >= phi^2 / w_inner (the slope
     at most the inner loop's 45 1/s): stable over 100 s (0.17 / 0.19 cm over [60, 100] s).
-    Here the layer decays faster (n_i = 0.8) so that 20 s show it."""
+    Here the layer decays ten times faster (n_i = 1.5) so that 10 s show it."""
     c = cc.make_controller("ABTSMC", "tuned", 1)
     assert c.core.G["slope_max"] == pytest.approx(45.0)
     assert c.core._layer(1.0, 3.0) == 1.0 and c.core._layer(1e-3, 3.0) == pytest.approx(0.2)
     assert "slope_max" not in cc.make_controller("ABTSMC", "tuned", 1, sample_rule=False).core.G
-    with_cap = loop.simulate_closed_loop("ABTSMC", "tuned", 1, n_i=0.8)
-    assert _error(with_cap) <= 0.01
-    without = loop.simulate_closed_loop("ABTSMC", "tuned", 1, n_i=0.8, sample_rule=False)
-    assert _error(without) > 1.0
+    with_cap = loop.simulate_closed_loop("ABTSMC", "tuned", 1, t_end=10.0, n_i=1.5)
+    assert _error(with_cap, t0=5.0) <= 0.01            # measured 0.44 cm
+    without = loop.simulate_closed_loop("ABTSMC", "tuned", 1, t_end=10.0, n_i=1.5,
+                                        sample_rule=False)
+    assert _error(without, t0=5.0) > 1.0
 
 
 def test_prepare_takes_another_step_or_end():
