@@ -15,7 +15,7 @@ from pathlib import Path
 from . import build, metrics
 from .errors import UsageError
 from .scenario import (CONTROLLER, PLANT, Bound, ScenarioError, apply_overrides, bind,
-                       find_scenario, load_scenario)
+                       divides, find_scenario, load_scenario)
 
 MODES = ("cosim", "monolithic")
 
@@ -79,11 +79,9 @@ def prepare(scenario: str | Path, controller: str | None = None, preset: str | N
     if step_size is not None or stop_time is not None:
         h = sc.step_size if step_size is None else float(step_size)
         t1 = sc.stop_time if stop_time is None else float(stop_time)
-        span = t1 - sc.start_time
-        n = round(span / h) if h > 0.0 else 0
-        if n < 1 or abs(n * h - span) > 1e-9 * max(1.0, abs(t1)):
+        if not divides(h, sc.start_time, t1):
             raise ScenarioError(f"{sc.path}: step size {h} s does not divide "
-                                f"stop_time - start_time = {span} s")
+                                f"stop_time - start_time = {t1 - sc.start_time} s")
         sc = replace(sc, step_size=h, stop_time=t1)
     fmus = resolve_fmus(sc)
     variables = {}

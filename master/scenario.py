@@ -91,6 +91,13 @@ class Scenario:
         return f"{self.path}: {fld}"
 
 
+def divides(h: float, t0: float, t1: float) -> bool:
+    """Whether the communication step h (s) divides [t0, t1] into a whole number (>= 1) of
+    steps, to 1e-9 relative."""
+    n = round((t1 - t0) / h) if h > 0.0 else 0
+    return n >= 1 and abs(n * h - (t1 - t0)) <= 1e-9 * max(1.0, abs(t1))
+
+
 # --- parsing helpers ---------------------------------------------------------------------
 
 def _err(path: Path, fld: str, msg: str) -> ScenarioError:
@@ -195,8 +202,7 @@ def parse_scenario(data: dict, path: Path) -> Scenario:
     h = _number(path, "simulation.step_size", sim.get("step_size", 1e-3), positive=True)
     if t1 <= t0:
         raise _err(path, "simulation.stop_time", f"{t1} must be > start_time {t0}")
-    n = round((t1 - t0) / h)
-    if n < 1 or abs(n * h - (t1 - t0)) > 1e-9 * max(1.0, abs(t1)):
+    if not divides(h, t0, t1):
         raise _err(path, "simulation.step_size",
                    f"stop_time - start_time = {t1 - t0} is not a multiple of {h}")
     algorithm = sim.get("algorithm", "gauss-seidel")

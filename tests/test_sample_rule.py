@@ -149,3 +149,16 @@ def test_prepare_takes_another_step_or_end():
     assert (prep.scenario.step_size, prep.scenario.stop_time, prep.scenario.n_steps) == (0.01, 30.0, 3000)
     with pytest.raises(ScenarioError, match="step size 0.007 s does not divide"):
         run_cmd.prepare("case1", step_size=0.007)
+
+
+def test_nothing_is_rebuilt_when_the_gains_stay():
+    """A-BTSMC has no jump observer: up to 5 ms its gains are the preset's, and a step of 5 ms
+    keeps its chain (no rebuild, nothing logged); I-BTSMC's jump observer is capped there."""
+    for kind, rebuilt in (("ABTSMC", False), ("IBTSMC", True)):
+        c = cc.make_controller(kind, "tuned", 1)
+        c.reset(0.0, [0.0] * 6)
+        core = c.core
+        c.output(0.0, [0.0] * 6)
+        c.advance(0.0, 0.005)
+        assert (c.core is not core) == rebuilt and (c.sample_note is not None) == rebuilt
+        assert c.h_design == 0.005

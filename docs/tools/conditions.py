@@ -22,10 +22,10 @@ from multiprocessing import Pool
 import numpy as np
 
 from cdvsim.master import run_cmd
+from cdvsim.master.robustness import DIVERGED_M as DIVERGED
 
 CONTROLLERS = ("IBTSMC", "ABTSMC", "IBC")
 WINDOWS = ((10.0, 20.0), (20.0, 40.0), (40.0, 60.0), (60.0, 100.0))
-DIVERGED = 1.0
 
 
 def errors(job):

@@ -17,11 +17,11 @@ import math
 from multiprocessing import Pool
 
 from cdvsim.master import run_cmd
+from cdvsim.master.robustness import DIVERGED_M as DIVERGED
 
 SCENARIOS = ("case1", "case2", "case1_sensors", "case2_sensors", "point_to_point_sensors",
              "case1_hydraulic", "case2_hydraulic", "case1_realistic", "case2_realistic")
 CONTROLLERS = ("IBTSMC", "ABTSMC", "IBC")
-DIVERGED = 1.0   # m, as `cdvsim robustness` counts a diverged run
 
 
 def cell(job):

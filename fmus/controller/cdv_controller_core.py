@@ -669,10 +669,10 @@ class Controller:
         self._pick = operator.itemgetter(*pos)
         self._jw = self.core.idx["w"]
 
-    def _make_core(self, h: Optional[float]) -> ChainCore:
-        """The chain with the gains of the parameters (the actuator's scaling, D8) and, for a
-        sample period h (D13; None: the parameters' own), sample_scaled; sets the jump
-        observer's switch (D10) for those gains."""
+    def _gains_for(self, h: Optional[float]) -> tuple:
+        """(the chain's gains, the jump observer's fast gains or None) of the parameters (the
+        actuator's scaling, D8) and, for a sample period h (D13; None: the parameters' own),
+        sample_scaled."""
         vals, kind, opt = self.vals, self.kind, self._opt
         g = actuator_scaled(vals, kind)
         if h is not None:
@@ -682,28 +682,41 @@ class Controller:
             gains["slope_max"] = _inner_loop(g, kind)[1]   # bandwidth (as scaled for h, D8)
         # D10: the vehicle observer's bandwidth raised while a jump of d2 shows (est_jump_lambda),
         # not behind a vehicle position later than that bandwidth's time constant
-        self._jump_lambda = (vals["state_estimator"] and vals["est_jump"]
-                             and g["est_jump_lambda"] > 1.0 and opt.estimator == "IE"
-                             and opt.use_observer
-                             and (gains["lambda2"] * g["est_jump_lambda"] * vals["est_delay1"]
-                                  <= JUMP_LAMBDA_LATENCY))
-        fast = {"lambda2": gains["lambda2"] * g["est_jump_lambda"]} if self._jump_lambda else None
+        jump = (vals["state_estimator"] and vals["est_jump"]
+                and g["est_jump_lambda"] > 1.0 and opt.estimator == "IE" and opt.use_observer
+                and (gains["lambda2"] * g["est_jump_lambda"] * vals["est_delay1"]
+                     <= JUMP_LAMBDA_LATENCY))
+        del gains["est_jump_lambda"]   # the chain has it as its fast gains, or not at all
+        return gains, ({"lambda2": gains["lambda2"] * g["est_jump_lambda"]} if jump else None)
+
+    def _make_core(self, h: Optional[float], gains_fast: Optional[tuple] = None) -> ChainCore:
+        """The chain with `_gains_for(h)` (or the gains_fast given); sets the jump observer's
+        switch (D10) for those gains."""
+        vals, kind = self.vals, self.kind
+        gains, fast = self._gains_for(h) if gains_fast is None else gains_fast
+        self._jump_lambda = fast is not None
         try:   # what determines the chain: the kind, every parameter, the known model, h
             key = (kind, tuple(sorted(vals.items())), self.p) + (() if h is None else (h,))
             hash(key)
         except TypeError:
             key = None
-        self._chain_gains = gains
-        return ChainCore(self._spec, gains, opt, self._rbfs, fast_gains=fast, trace_key=key)
+        self._chain_gains, self._fast_gains = gains, fast
+        return ChainCore(self._spec, gains, self._opt, self._rbfs, fast_gains=fast,
+                         trace_key=key)
 
     def _resample(self, h: float) -> None:
         """D13: the chain rebuilt for the sample period h (longer than the gains were made
         for), its states carried over bumplessly: each observer's d_i_hat = phi_i + lambda_i
         xi_i and the sliding surface's lambda I keep their values at the last output's state;
         then the last output() again with the new gains (the command already held over this
-        step was made with the old ones)."""
+        step was made with the old ones). Gains that the longer step leaves as they were (a
+        controller without the jump observer up to 5 ms): nothing is rebuilt."""
+        self.h_design = h
+        gf = self._gains_for(h)
+        if gf == (self._chain_gains, self._fast_gains):
+            return
         old, old_gains = self.core, self._chain_gains
-        new = self._make_core(h)
+        new = self._make_core(h, gf)
         S = list(old.S)
         t, x = self._last
         xi = old._coords(x)
@@ -725,7 +738,6 @@ class Controller:
                             f"{self._chain_gains['lambda2']:.4g} 1/s"
                             + (f" (jump {new._lams[True][2]:.4g} 1/s)" if new._switching
                                else ", no jump observer"))
-        self.h_design = h
         self._again = None
         self.output(*self._last_call)
 
