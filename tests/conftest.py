@@ -1,6 +1,12 @@
-"""Shared fixtures: the project's FMUs, built once per test session."""
+"""Shared fixtures: the project's FMUs, built once per test session; the tuned closed loops
+of the paper's cases, run once per test session (across pytest-xdist's workers)."""
 from __future__ import annotations
 
+import fcntl
+import math
+import pickle
+
+import numpy as np
 import pytest
 
 from cdvsim.master import build
@@ -12,3 +18,56 @@ def fmu_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("fmus")
     build.build_all(out)
     return out
+
+
+#: the length of the cached runs: the paper's horizon, whose [10, 20] s window is the headline
+FULL_S = 20.0
+
+
+def prefix(res: dict, t_end: float) -> dict:
+    """The first t_end s of a loop.simulate_closed_loop result (a run of a shorter horizon
+    gives these numbers bit for bit: nothing of a step depends on the stop time; the test of
+    this is tests/test_controller_core.py, test_a_shorter_run_is_a_prefix_of_the_longer)."""
+    t, failed = res["t"], float(res["failed_at"])
+    if (math.isfinite(failed) and failed <= t_end + 1e-9) or t[-1] < t_end - 1e-9:
+        raise ValueError(f"the cached run does not reach {t_end} s")
+    n = int(np.searchsorted(t, t_end + 1e-9))   # the points t_k <= t_end
+    return {k: (v[:n] if isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == len(t) else v)
+            for k, v in res.items()}
+
+
+@pytest.fixture(scope="session")
+def closed_loop(tmp_path_factory, worker_id):
+    """closed_loop(kind, case, t_end=20.0): loop.simulate_closed_loop(kind, "tuned", case)
+    (ideal sensors, h = 1 ms) cut to t_end s. Each of the six runs is made once per test
+    session: the first worker to need it runs the 20 s and leaves it in a file the others
+    read (a lock per run), so the headline runs of tests/test_controller_core.py are also
+    tests/test_libcosim.py's Gauss-Seidel references and the short ideal runs elsewhere."""
+    from cdvsim.master import loop
+
+    root = tmp_path_factory.getbasetemp()
+    if worker_id != "master":   # the session's folder, shared by the workers
+        root = root.parent
+    folder = root / "closed_loop_runs"
+    folder.mkdir(exist_ok=True)
+    mine: dict = {}
+
+    def get(kind: str, case: int, t_end: float = FULL_S) -> dict:
+        if t_end > FULL_S:
+            raise ValueError(f"t_end = {t_end} s is longer than the cached {FULL_S} s")
+        key = (kind, int(case))
+        res = mine.get(key)
+        if res is None:
+            path = folder / f"{kind}_case{case}.pickle"
+            with open(folder / f"{kind}_case{case}.lock", "w") as lock:
+                fcntl.flock(lock, fcntl.LOCK_EX)
+                if path.exists():
+                    res = pickle.loads(path.read_bytes())
+                else:
+                    res = loop.simulate_closed_loop(kind, "tuned", case, t_end=FULL_S)
+                    tmp = path.with_suffix(".tmp")
+                    tmp.write_bytes(pickle.dumps(res))
+                    tmp.replace(path)
+            mine[key] = res
+        return res if t_end == FULL_S else prefix(res, t_end)
+    return get

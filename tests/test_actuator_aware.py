@@ -202,12 +202,11 @@ def test_wheel_zero_dynamics_nominal_is_bounded_and_a_small_radius_escapes():
     assert small["omega0"] == pytest.approx(math.sqrt(3 * 250.0 * 0.64 / 100.0))
 
 
-def test_wheel_zero_dynamics_matches_the_closed_loop_wheel():
+def test_wheel_zero_dynamics_matches_the_closed_loop_wheel(closed_loop):
     """The zero dynamics are what the tuned loop leaves to the wheel: over Case 2's first
     7 s the largest wheel rate of the closed loop (ideal sensors) and of the perfect-tracking
     wheel agree within 0.02 rad/s (measured 1.1044 and 1.0947 rad/s)."""
-    from cdvsim.master import loop
-    res = loop.simulate_closed_loop("IBTSMC", "tuned", 2, t_end=7.0)
+    res = closed_loop("IBTSMC", 2, 7.0)
     zd = analyze.wheel_zero_dynamics(pm.PlantParams(), 2, t_end=7.0)
     assert zd["escape_t"] is None
     assert abs(np.max(np.abs(res["x"][:, 3])) - zd["max_x4"]) < 0.02

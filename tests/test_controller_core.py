@@ -198,14 +198,27 @@ def test_output_is_pure_in_the_inputs_at_t():
 # --- the plant, n = 6, pure-function closed loop ----------------------------------------------
 
 @pytest.fixture(scope="module")
-def runs():
+def runs(closed_loop):
+    """The 20 s runs: the tuned ones from the session's cache (conftest.closed_loop)."""
     cache = {}
 
     def get(kind, preset, case):
+        if preset == "tuned":
+            return closed_loop(kind, case)
         if (kind, preset, case) not in cache:
             cache[(kind, preset, case)] = loop.simulate_closed_loop(kind, preset, case)
         return cache[(kind, preset, case)]
     return get
+
+
+def test_a_shorter_run_is_a_prefix_of_the_longer(closed_loop):
+    """What the session's cache of the tuned runs relies on (conftest.prefix): a run of 3 s
+    equals the first 3 s of the 20 s run bit for bit (nothing depends on the stop time)."""
+    short = loop.simulate_closed_loop("IBTSMC", "tuned", 2, t_end=3.0)
+    cut = closed_loop("IBTSMC", 2, 3.0)
+    assert sorted(short) == sorted(cut) and len(short["t"]) == 3001
+    for k, v in short.items():
+        assert np.array_equal(v, cut[k], equal_nan=v.dtype.kind == "f"), k
 
 
 #: headline numbers (max |z1| over [10, 20] s, m) of the tuned presets, pinned

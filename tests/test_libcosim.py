@@ -85,11 +85,15 @@ def exported(tmp_path_factory):
 SERIES = [("plant", "x1"), ("controller", "z1"), ("controller", "u")]
 
 
-def _compare(exported, case, ctrl, t_end):
+def _compare(exported, closed_loop, case, ctrl, t_end):
     d = exported[(case, ctrl)]
     lib = run_libcosim(d / "OspSystemStructure.xml", t_end, 1e-3, SERIES)
     jac = run_master(case, ctrl, t_end, "jacobi")
-    gs = run_master(case, ctrl, t_end, "gauss-seidel")
+    # the master's default order: the session's tuned run (conftest.closed_loop), equal bit
+    # for bit to run_master(case, ctrl, t_end, "gauss-seidel") (the scenario file's plant and
+    # controller; test_gauss_seidel_reference_is_the_scenario_run)
+    r = closed_loop(ctrl, int(case[-1]), t_end)
+    gs = {("plant", "x1"): r["x"][:, 0], ("controller", "z1"): r["z1"], ("controller", "u"): r["u"]}
     return lib, jac, gs
 
 
@@ -103,9 +107,9 @@ FULL = ("case2", "IBTSMC")
 
 
 @pytest.mark.parametrize("case,ctrl", CASES)
-def test_libcosim_runs_each_case_and_controller(exported, case, ctrl):
+def test_libcosim_runs_each_case_and_controller(exported, closed_loop, case, ctrl):
     t_end = 20.0 if (case, ctrl) == FULL else 3.0
-    lib, jac, gs = _compare(exported, case, ctrl, t_end)
+    lib, jac, gs = _compare(exported, closed_loop, case, ctrl, t_end)
     n = len(gs[("plant", "x1")])
     assert len(lib[("plant", "x1")]) >= n - 1
     n = min(n, len(lib[("plant", "x1")]))
@@ -123,6 +127,18 @@ def test_libcosim_runs_each_case_and_controller(exported, case, ctrl):
     assert abs(z_lib - z_gs) <= 1e-3
     if (case, ctrl) == FULL:  # the whole window [10, 20] s was compared (measured: the
         assert w.sum() >= 10000   # one-step delay costs 0.31 mm, 0.971 cm against 0.940 cm)
+
+
+@pytest.mark.parametrize("case", ["case1", "case2"])
+def test_gauss_seidel_reference_is_the_scenario_run(closed_loop, case):
+    """The reference above: the scenario file's monolithic Gauss-Seidel run equals the
+    session's closed loop (loop.simulate_closed_loop) bit for bit (over 0.5 s: the same
+    slaves, start values and transfer order)."""
+    gs = run_master(case, "IBTSMC", 0.5, "gauss-seidel")
+    r = closed_loop("IBTSMC", int(case[-1]), 0.5)
+    for key, ref in ((("plant", "x1"), r["x"][:, 0]), (("controller", "z1"), r["z1"]),
+                     (("controller", "u"), r["u"])):
+        assert np.array_equal(gs[key], ref), key
 
 
 def test_libcosim_reads_the_ssp_description_like_the_osp_one(exported):

@@ -226,18 +226,19 @@ def test_output_stays_pure_with_the_estimator():
 
 
 @pytest.fixture(scope="module")
-def short_runs():
-    jobs = [("IBTSMC", 1, dict(t_end=8.0, window=(7.0, 8.0))),
-            ("IBTSMC", 1, dict(t_end=8.0, window=(7.0, 8.0), sigma=rh.ISSUE_SIGMA, seed=7)),
+def short_runs(closed_loop):
+    """Case 1 over 8 s: ideal (the first 8 s of the session's tuned run, = rh.run(..., t_end=8)),
+    behind the issue's noise, and behind it on a mismatched plant."""
+    jobs = [("IBTSMC", 1, dict(t_end=8.0, window=(7.0, 8.0), sigma=rh.ISSUE_SIGMA, seed=7)),
             ("IBTSMC", 1, dict(t_end=8.0, window=(7.0, 8.0), sigma=rh.ISSUE_SIGMA, seed=8,
                                params=rh.mismatch_params(1, seed=5)[0]))]
-    return rh.run_many(jobs, 2)
+    return [rh.metrics(closed_loop("IBTSMC", 1, 8.0), 7.0, 8.0)] + rh.run_many(jobs, 2)
 
 
-def test_ideal_case2_switch_meets_the_issue_bound():
+def test_ideal_case2_switch_meets_the_issue_bound(closed_loop):
     """Ideal sensors, Case 2 over [14, 16] s (the t = 15 s switch is the window's maximum):
     <= 1 cm (measured 0.922 cm; the fixed-gain estimator 1.227 cm)."""
-    m = rh.run("IBTSMC", 2, t_end=16.0, window=(14.0, 16.0))
+    m = rh.metrics(closed_loop("IBTSMC", 2, 16.0), 14.0, 16.0)
     assert not m["diverged"] and m["max_err"] < 0.0095
 
 
