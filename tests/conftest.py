@@ -41,8 +41,9 @@ def closed_loop(tmp_path_factory, worker_id):
     """closed_loop(kind, case, t_end=20.0): loop.simulate_closed_loop(kind, "tuned", case)
     (ideal sensors, h = 1 ms) cut to t_end s. Each of the six runs is made once per test
     session: the first worker to need it runs the 20 s and leaves it in a file the others
-    read (a lock per run), so the headline runs of tests/test_controller_core.py are also
-    tests/test_libcosim.py's Gauss-Seidel references and the short ideal runs elsewhere."""
+    read (a worker that finds it being made runs its own horizon instead of waiting), so
+    the headline runs of tests/test_controller_core.py are also tests/test_libcosim.py's
+    Gauss-Seidel references and the short ideal runs elsewhere."""
     from cdvsim.master import loop
 
     root = tmp_path_factory.getbasetemp()
@@ -60,7 +61,13 @@ def closed_loop(tmp_path_factory, worker_id):
         if res is None:
             path = folder / f"{kind}_case{case}.pickle"
             with open(folder / f"{kind}_case{case}.lock", "w") as lock:
-                fcntl.flock(lock, fcntl.LOCK_EX)
+                try:
+                    fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    # another worker is making it: run this horizon here rather than wait
+                    # (a worker waiting on a lock is a core idle)
+                    if not path.exists():
+                        return loop.simulate_closed_loop(kind, "tuned", case, t_end=t_end)
                 if path.exists():
                     res = pickle.loads(path.read_bytes())
                 else:

@@ -214,8 +214,9 @@ def runs(closed_loop):
 def test_a_shorter_run_is_a_prefix_of_the_longer(closed_loop):
     """What the session's cache of the tuned runs relies on (conftest.prefix): a run of 3 s
     equals the first 3 s of the 20 s run bit for bit (nothing depends on the stop time)."""
+    from conftest import prefix
     short = loop.simulate_closed_loop("IBTSMC", "tuned", 2, t_end=3.0)
-    cut = closed_loop("IBTSMC", 2, 3.0)
+    cut = prefix(closed_loop("IBTSMC", 2), 3.0)
     assert sorted(short) == sorted(cut) and len(short["t"]) == 3001
     for k, v in short.items():
         assert np.array_equal(v, cut[k], equal_nan=v.dtype.kind == "f"), k

@@ -31,6 +31,34 @@ def test_kalman_gain_solves_the_riccati_equation(order, q):
     assert np.all(poles < 1.0)
 
 
+def test_the_3x3_riccati_solver_equals_the_general_one_bit_for_bit():
+    """The unrolled 3 x 3 path (order 1, every cell of the adaptive gains) against the list
+    code it replaced, any n: the same floats (hex) on 300 random axis models over the grid's
+    range and beyond; _inv3 against _inv on matrices with zeros, ties and singular ones."""
+    import random
+    rng = random.Random(1)
+    for _ in range(300):
+        dt = 10.0 ** rng.uniform(-4.0, -1.0)
+        A, Q = se.axis_model(dt, 10.0 ** rng.uniform(-6, 2), 10.0 ** rng.uniform(-6, 4), 1)
+        r_pos, r_rate = 10.0 ** rng.uniform(-14, -2), 10.0 ** rng.uniform(-12, 0)
+        fast = se._dare_doubling3(A, Q, r_pos, r_rate, 1e-13, 200)
+        ref = se._dare_doubling(A, Q, r_pos, r_rate, 1e-13, 200)
+        assert [v.hex() for r in fast for v in r] == [v.hex() for r in ref for v in r]
+    singular = 0
+    for _ in range(20000):
+        a = [rng.choice((0.0, 1.0, -1.0, 2.0, rng.uniform(-3.0, 3.0), rng.uniform(-1e-8, 1e-8)))
+             for _ in range(9)]
+        try:
+            ref = [v.hex() for r in se._inv([a[0:3], a[3:6], a[6:9]]) for v in r]
+        except ZeroDivisionError:
+            singular += 1
+            with pytest.raises(ZeroDivisionError):
+                se._inv3(tuple(a))
+            continue
+        assert [v.hex() for v in se._inv3(tuple(a))] == ref
+    assert singular > 100      # the singular branch was exercised
+
+
 def _estimator_run(sigma, t_end=3.0, seed=3, case=1):
     """The plant under a fixed torque profile (no controller), the default preset's estimator
     fed with the measured state and the applied torque; returns t, x, x_hat, d (acting), d_hat."""

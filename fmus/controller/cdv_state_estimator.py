@@ -82,6 +82,7 @@ FMUs (PythonFMU #228).
 from __future__ import annotations
 
 import math
+from operator import add, sub
 from typing import Optional, Sequence
 
 try:  # inside the package
@@ -165,11 +166,108 @@ def axis_model(dt: float, q_acc: float, q_dist: float, order: int = 1):
     return A, _add(block(q_dist, n - 1), block(q_acc, 1))
 
 
+def _mm3(a: tuple, b: tuple) -> tuple:
+    """_mm of two 3 x 3 matrices as row-major 9-tuples: the same sums, from 0.0 left to
+    right, so the same floats."""
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = a
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = b
+    return (0.0 + a0 * b0 + a1 * b3 + a2 * b6, 0.0 + a0 * b1 + a1 * b4 + a2 * b7,
+            0.0 + a0 * b2 + a1 * b5 + a2 * b8,
+            0.0 + a3 * b0 + a4 * b3 + a5 * b6, 0.0 + a3 * b1 + a4 * b4 + a5 * b7,
+            0.0 + a3 * b2 + a4 * b5 + a5 * b8,
+            0.0 + a6 * b0 + a7 * b3 + a8 * b6, 0.0 + a6 * b1 + a7 * b4 + a8 * b7,
+            0.0 + a6 * b2 + a7 * b5 + a8 * b8)
+
+
+def _tr3(a: tuple) -> tuple:
+    return a[0], a[3], a[6], a[1], a[4], a[7], a[2], a[5], a[8]
+
+
+def _inv3(a: tuple) -> tuple:
+    """_inv of a 3 x 3 row-major 9-tuple, unrolled: the same Gauss-Jordan steps (partial
+    pivoting, the first of equal pivots, the rows swapped as _inv swaps them, a row with a
+    zero in the pivot column left alone) on the columns that still matter (an eliminated
+    column is exactly 0 or 1 in _inv and feeds nothing), so the same floats."""
+    m = [(a[0], a[1], a[2], 1.0, 0.0, 0.0), (a[3], a[4], a[5], 0.0, 1.0, 0.0),
+         (a[6], a[7], a[8], 0.0, 0.0, 1.0)]
+    # column 0: pivot, normalise (columns 1-5), eliminate from the other two rows
+    p, best = 0, abs(a[0])
+    if abs(a[3]) > best:
+        p, best = 1, abs(a[3])
+    if abs(a[6]) > best:
+        p = 2
+    m[0], m[p] = m[p], m[0]
+    piv, b1, b2, b3, b4, b5 = m[0]
+    if piv == 0.0:
+        raise ZeroDivisionError("singular matrix in the Kalman gain design")
+    b1, b2, b3, b4, b5 = b1 / piv, b2 / piv, b3 / piv, b4 / piv, b5 / piv
+    f, c1, c2, c3, c4, c5 = m[1]
+    if f != 0.0:
+        c1, c2, c3, c4, c5 = c1 - f * b1, c2 - f * b2, c3 - f * b3, c4 - f * b4, c5 - f * b5
+    f, d1, d2, d3, d4, d5 = m[2]
+    if f != 0.0:
+        d1, d2, d3, d4, d5 = d1 - f * b1, d2 - f * b2, d3 - f * b3, d4 - f * b4, d5 - f * b5
+    # column 1: rows (b, c, d) from column 1 on; pivot between c and d
+    if abs(d1) > abs(c1):
+        c1, c2, c3, c4, c5, d1, d2, d3, d4, d5 = d1, d2, d3, d4, d5, c1, c2, c3, c4, c5
+    if c1 == 0.0:
+        raise ZeroDivisionError("singular matrix in the Kalman gain design")
+    c2, c3, c4, c5 = c2 / c1, c3 / c1, c4 / c1, c5 / c1
+    if b1 != 0.0:
+        b2, b3, b4, b5 = b2 - b1 * c2, b3 - b1 * c3, b4 - b1 * c4, b5 - b1 * c5
+    if d1 != 0.0:
+        d2, d3, d4, d5 = d2 - d1 * c2, d3 - d1 * c3, d4 - d1 * c4, d5 - d1 * c5
+    # column 2: the pivot is d's
+    if d2 == 0.0:
+        raise ZeroDivisionError("singular matrix in the Kalman gain design")
+    d3, d4, d5 = d3 / d2, d4 / d2, d5 / d2
+    if b2 != 0.0:
+        b3, b4, b5 = b3 - b2 * d3, b4 - b2 * d4, b5 - b2 * d5
+    if c2 != 0.0:
+        c3, c4, c5 = c3 - c2 * d3, c4 - c2 * d4, c5 - c2 * d5
+    return b3, b4, b5, c3, c4, c5, d3, d4, d5
+
+
+def _dare_doubling3(A: Mat, Q: Mat, r_pos: float, r_rate: float, tol: float,
+                    max_iter: int) -> Mat:
+    """solve_filter_dare for n = 3 (order 1, every axis of the default filter; the adaptive
+    gains solve it at every new cell): the same iteration on 9-tuples, equal bit for bit
+    (tests/test_robust_design.py), about three times faster."""
+    Ak = _tr3(tuple(v for r in A for v in r))
+    Gk = (1.0 / r_pos, 0.0, 0.0, 0.0, 1.0 / r_rate, 0.0, 0.0, 0.0, 0.0)
+    Hk = tuple(v for r in Q for v in r)
+    for _ in range(max_iter):
+        g = _mm3(Gk, Hk)
+        Winv = _inv3((1.0 + g[0], 0.0 + g[1], 0.0 + g[2], 0.0 + g[3], 1.0 + g[4], 0.0 + g[5],
+                      0.0 + g[6], 0.0 + g[7], 1.0 + g[8]))
+        AW = _mm3(Ak, Winv)
+        A_next = _mm3(AW, Ak)
+        At = _tr3(Ak)
+        G_next = tuple(map(add, Gk, _mm3(_mm3(AW, Gk), At)))
+        H_next = tuple(map(add, Hk, _mm3(_mm3(At, Hk), _mm3(Winv, Ak))))
+        diff = max(map(abs, map(sub, H_next, Hk)))
+        scale = max(map(abs, H_next))
+        Ak, Gk, Hk = A_next, G_next, H_next
+        if diff <= tol * scale:
+            break
+    else:
+        raise ArithmeticError("the Kalman gain design (doubling algorithm) did not converge")
+    return [[0.5 * (Hk[3 * i + j] + Hk[3 * j + i]) for j in range(3)] for i in range(3)]
+
+
 def solve_filter_dare(A: Mat, Q: Mat, r_pos: float, r_rate: float, tol: float = 1e-13,
                       max_iter: int = 200) -> Mat:
     """A-priori steady-state covariance P = A P A' - A P H'(H P H' + R)^-1 H P A' + Q with
     H = [[1,0,...],[0,1,0,...]], R = diag(r_pos, r_rate): the doubling algorithm on the dual
     control DARE (A -> A', B -> H')."""
+    if len(A) == 3:
+        return _dare_doubling3(A, Q, r_pos, r_rate, tol, max_iter)
+    return _dare_doubling(A, Q, r_pos, r_rate, tol, max_iter)
+
+
+def _dare_doubling(A: Mat, Q: Mat, r_pos: float, r_rate: float, tol: float,
+                   max_iter: int) -> Mat:
+    """solve_filter_dare on lists, any n (order 2: n = 4)."""
     n = len(A)
     Ak = _tr(A)
     Gk = [[0.0] * n for _ in range(n)]   # H' R^-1 H
