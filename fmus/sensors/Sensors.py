@@ -56,6 +56,25 @@ class Sensors(fmi.CdvSlave):
                                                                        self.state, self.p)),
                         f"measured {name}, {unit}", depends_on=(name,))
 
+    #: fmi2GetReal batches: value references -> the channel indices of outputs y1..y6, ()
+    #: when the batch has another variable
+    _batches = None
+
+    def _get_plan(self, key):
+        names = {vr: v.name for vr, v in self.vars.items()}
+        ys = {f"y{i + 1}": i for i in range(len(model.MEASURED))}
+        idx = tuple(ys.get(names.get(vr)) for vr in key)
+        return idx if key and None not in idx else ()
+
+    def get_real(self, vrs):
+        """fmi2GetReal: a batch of outputs y_i read in one pass (model.outputs); other
+        variables as cdv_fmi_base reads them."""
+        plan = self.batch_plan("_batches", vrs, self._get_plan)
+        if not plan:
+            return super().get_real(vrs)
+        return model.outputs(plan, [getattr(self, model.MEASURED[i]) for i in plan],
+                             self.state, self.p)
+
     def validate(self) -> None:
         p = model.SensorParams.from_flat({k: getattr(self, k) for k in self._parameters})
         p.validate()

@@ -206,12 +206,23 @@ def output(i: int, x: float, s: SensorState, p: SensorParams) -> float:
     """y_i at the current communication point (channel index i = 0..5), given the true x_i
     just set. It depends on x only when ideal, or when delay_i = 0 and now is a sample instant
     (the sample taken now is output now); it never changes the state."""
+    return outputs((i,), (x,), s, p)[0]
+
+
+def outputs(idx: Sequence[int], xs: Sequence[float], s: SensorState,
+            p: SensorParams) -> list[float]:
+    """[y_i for i in idx] (`output`, every channel of a read at once) given the true values
+    xs of those channels."""
     if p.ideal:
-        return x
-    c = p.channels[i]
-    if c.delay == 0.0 and s.tick % channel_ticks(p)[i][0] == 0:
-        return measure(x, s.w_next[i], c)
-    return s.held[i]
+        return list(xs)
+    n_t = channel_ticks(p)
+    tick, chans, w, held = s.tick, p.channels, s.w_next, s.held
+    out = []
+    for i, x in zip(idx, xs):
+        c = chans[i]
+        out.append(measure(x, w[i], c) if c.delay == 0.0 and tick % n_t[i][0] == 0
+                   else held[i])
+    return out
 
 
 def advance(s: SensorState, xs: Sequence[float], m: int, p: SensorParams) -> None:
@@ -221,13 +232,13 @@ def advance(s: SensorState, xs: Sequence[float], m: int, p: SensorParams) -> Non
     if p.ideal:
         s.tick += m
         return
-    end = s.tick + m
-    for i, (c, (n_s, n_d)) in enumerate(zip(p.channels, channel_ticks(p))):
-        line = s.lines[i]
-        first = -(-s.tick // n_s) * n_s  # the first sample tick >= s.tick
-        for j in range(first, end, n_s):
-            line.append((j + n_d, measure(xs[i], s.w_next[i], c)))
-            s.w_next[i] = draw(s.rngs[i])
+    tick = s.tick
+    end = tick + m
+    w, rngs, held = s.w_next, s.rngs, s.held
+    for i, (c, (n_s, n_d), line, x) in enumerate(zip(p.channels, channel_ticks(p), s.lines, xs)):
+        for j in range(-(-tick // n_s) * n_s, end, n_s):  # the sample ticks >= tick
+            line.append((j + n_d, measure(x, w[i], c)))
+            w[i] = draw(rngs[i])
         while line and line[0][0] <= end:
-            s.held[i] = line.popleft()[1]
+            held[i] = line.popleft()[1]
     s.tick = end
