@@ -129,13 +129,13 @@ def test_libcosim_runs_each_case_and_controller(exported, closed_loop, case, ctr
         assert w.sum() >= 10000   # one-step delay costs 0.31 mm, 0.971 cm against 0.940 cm)
 
 
-@pytest.mark.parametrize("case", ["case1", "case2"])
-def test_gauss_seidel_reference_is_the_scenario_run(closed_loop, case):
+@pytest.mark.parametrize("case,ctrl", CASES)
+def test_gauss_seidel_reference_is_the_scenario_run(closed_loop, case, ctrl):
     """The reference above: the scenario file's monolithic Gauss-Seidel run equals the
     session's closed loop (loop.simulate_closed_loop) bit for bit (over 0.5 s: the same
     slaves, start values and transfer order)."""
-    gs = run_master(case, "IBTSMC", 0.5, "gauss-seidel")
-    r = closed_loop("IBTSMC", int(case[-1]), 0.5)
+    gs = run_master(case, ctrl, 0.5, "gauss-seidel")
+    r = closed_loop(ctrl, int(case[-1]), 0.5)
     for key, ref in ((("plant", "x1"), r["x"][:, 0]), (("controller", "z1"), r["z1"]),
                      (("controller", "u"), r["u"])):
         assert np.array_equal(gs[key], ref), key
