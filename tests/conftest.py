@@ -12,6 +12,19 @@ import pytest
 from cdvsim.master import build
 
 
+#: the modules whose tests run longest (5-10 s each: Dask clusters and CLI processes, the
+#: figures, the full-length libcosim run), collected first: pytest-xdist hands the tests out
+#: in collection order, so that a long test started last does not leave one worker running
+#: alone at the end (the longest-first rule of scheduling)
+LONG_FIRST = ("test_sweep_resume.py", "test_libcosim.py", "test_run_reproduce.py",
+              "test_robustness.py", "test_sweep.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONG_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FIRST)))
+
+
 @pytest.fixture(scope="session")
 def fmu_dir(tmp_path_factory):
     """A folder holding every FMU of the project, freshly built from the sources."""
