@@ -233,7 +233,8 @@ def rhs_function(p: HydraulicParams):
             x_ff = 0.0
         else:
             q = Dn * w
-            dp = max(p_s - p_L if q > 0.0 else p_s + p_L, p_floor)
+            dp = p_s - p_L if q > 0.0 else p_s + p_L
+            dp = p_floor if p_floor > dp else dp       # max(dp, p_floor), as max() picks
             x_e = q / (K_v * sqrt(dp))
             x_ff = k_ff * copysign(abs(x_e) * stroke + x_dz, x_e)
         x_c = K_P * (e + z) + x_ff                     # PI torque loop, unsaturated command
@@ -280,6 +281,7 @@ def rk4_steps(x: State, u: float, omega: float, h: float, m: int, p: HydraulicPa
     f = rhs_function(p)
     tau_ref = saturate(u, p.tau_max)
     D_m, p_max = p.D_m, p.p_max
+    neg_p_max = -p_max
     observed = tau_rest is not None
     base = 4 if observed else 3
     quad = len(x) > base
@@ -291,41 +293,43 @@ def rk4_steps(x: State, u: float, omega: float, h: float, m: int, p: HydraulicPa
         nD, J = p.n * p.D_m, p.J_load
     for _ in range(m):
         # the stages j = 1..4: (vj, pj, zj) = (x_v', p_L', z'), aj = w' (observed), ij = the
-        # impulse's rate D_m sat(p_L)
+        # impulse's rate D_m sat(p_L) (sat written out as `saturate` is: this is the winch's
+        # inner loop, five clips per step)
         if observed:
             a1 = (nD * pl + tau_rest) / J
             v1, p1, z1 = f(xv, pl, z, w, a1, tau_ref)
-            i1 = D_m * saturate(pl, p_max)
+            i1 = D_m * (p_max if pl >= p_max else (neg_p_max if pl <= neg_p_max else pl))
             q = pl + hh * p1
             ww = w + hh * a1
             a2 = (nD * q + tau_rest) / J
             v2, p2, z2 = f(xv + hh * v1, q, z + hh * z1, ww, a2, tau_ref)
-            i2 = D_m * saturate(q, p_max)
+            i2 = D_m * (p_max if q >= p_max else (neg_p_max if q <= neg_p_max else q))
             q = pl + hh * p2
             ww = w + hh * a2
             a3 = (nD * q + tau_rest) / J
             v3, p3, z3 = f(xv + hh * v2, q, z + hh * z2, ww, a3, tau_ref)
-            i3 = D_m * saturate(q, p_max)
+            i3 = D_m * (p_max if q >= p_max else (neg_p_max if q <= neg_p_max else q))
             q = pl + h * p3
             ww = w + h * a3
             a4 = (nD * q + tau_rest) / J
             v4, p4, z4 = f(xv + h * v3, q, z + h * z3, ww, a4, tau_ref)
-            i4 = D_m * saturate(q, p_max)
+            i4 = D_m * (p_max if q >= p_max else (neg_p_max if q <= neg_p_max else q))
             w = w + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
         else:
             v1, p1, z1 = f(xv, pl, z, omega, 0.0, tau_ref)
-            i1 = D_m * saturate(pl, p_max)
+            i1 = D_m * (p_max if pl >= p_max else (neg_p_max if pl <= neg_p_max else pl))
             q = pl + hh * p1
             v2, p2, z2 = f(xv + hh * v1, q, z + hh * z1, omega, 0.0, tau_ref)
-            i2 = D_m * saturate(q, p_max)
+            i2 = D_m * (p_max if q >= p_max else (neg_p_max if q <= neg_p_max else q))
             q = pl + hh * p2
             v3, p3, z3 = f(xv + hh * v2, q, z + hh * z2, omega, 0.0, tau_ref)
-            i3 = D_m * saturate(q, p_max)
+            i3 = D_m * (p_max if q >= p_max else (neg_p_max if q <= neg_p_max else q))
             q = pl + h * p3
             v4, p4, z4 = f(xv + h * v3, q, z + h * z3, omega, 0.0, tau_ref)
-            i4 = D_m * saturate(q, p_max)
+            i4 = D_m * (p_max if q >= p_max else (neg_p_max if q <= neg_p_max else q))
         xv = xv + h6 * (v1 + 2.0 * v2 + 2.0 * v3 + v4)
-        pl = saturate(pl + h6 * (p1 + 2.0 * p2 + 2.0 * p3 + p4), p_max)
+        pl = pl + h6 * (p1 + 2.0 * p2 + 2.0 * p3 + p4)
+        pl = p_max if pl >= p_max else (neg_p_max if pl <= neg_p_max else pl)
         z = z + h6 * (z1 + 2.0 * z2 + 2.0 * z3 + z4)
         if quad:
             imp = imp + h6 * (i1 + 2.0 * i2 + 2.0 * i3 + i4)
