@@ -50,7 +50,7 @@ def prefix(res: dict, t_end: float) -> dict:
 
 
 @pytest.fixture(scope="session")
-def closed_loop(tmp_path_factory, worker_id):
+def closed_loop(tmp_path_factory, request):
     """closed_loop(kind, case, t_end=20.0): loop.simulate_closed_loop(kind, "tuned", case)
     (ideal sensors, h = 1 ms) cut to t_end s. Each of the six runs is made once per test
     session: the first worker to need it runs the 20 s and leaves it in a file the others
@@ -60,8 +60,8 @@ def closed_loop(tmp_path_factory, worker_id):
     from cdvsim.master import loop
 
     root = tmp_path_factory.getbasetemp()
-    if worker_id != "master":   # the session's folder, shared by the workers
-        root = root.parent
+    if hasattr(request.config, "workerinput"):   # a pytest-xdist worker: the session's
+        root = root.parent                       # folder, shared by the workers
     folder = root / "closed_loop_runs"
     folder.mkdir(exist_ok=True)
     mine: dict = {}
