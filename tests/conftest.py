@@ -2,9 +2,13 @@
 of the paper's cases, run once per test session (across pytest-xdist's workers)."""
 from __future__ import annotations
 
-import fcntl
 import math
 import pickle
+
+try:
+    import fcntl
+except ImportError:   # not POSIX: each worker makes its own runs
+    fcntl = None
 
 import numpy as np
 import pytest
@@ -71,6 +75,9 @@ def closed_loop(tmp_path_factory, request):
             raise ValueError(f"t_end = {t_end} s is longer than the cached {FULL_S} s")
         key = (kind, int(case))
         res = mine.get(key)
+        if res is None and fcntl is None:
+            res = loop.simulate_closed_loop(kind, "tuned", case, t_end=FULL_S)
+            mine[key] = res
         if res is None:
             path = folder / f"{kind}_case{case}.pickle"
             with open(folder / f"{kind}_case{case}.lock", "w") as lock:
