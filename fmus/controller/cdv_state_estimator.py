@@ -106,12 +106,7 @@ def _dot(a, b) -> float:
 
 
 def _mm(a: Mat, b: Mat) -> Mat:
-    if len(b) == 3 and len(b[0]) == 3:
-        # 3 x 3 unrolled (the Riccati solver's hot loop): the same sums as _dot, from 0.0
-        # left to right
-        (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = b
-        return [[0.0 + r0 * b00 + r1 * b10 + r2 * b20, 0.0 + r0 * b01 + r1 * b11 + r2 * b21,
-                 0.0 + r0 * b02 + r1 * b12 + r2 * b22] for r0, r1, r2 in a]
+    """a b on lists (the 3 x 3 products of the Riccati solver's hot loop are _mm3's)."""
     cols = list(zip(*b))
     return [[_dot(row, col) for col in cols] for row in a]
 
