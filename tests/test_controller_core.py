@@ -229,9 +229,9 @@ def test_a_shorter_run_is_a_prefix_of_the_longer(closed_loop):
 #: 9.218e-3, 1.044e-2, 1.892e-2, 4.963e-4, 1.213e-2; with the fixed-gain estimator 5.20e-4,
 #: 1.220e-2, 1.26e-2, 2.506e-2, 8.10e-4, 1.443e-2; before any estimator 1.11e-4, 9.60e-3,
 #: 1.258e-2, 2.501e-2, 1.54e-4, 1.356e-2)
-TUNED_MAX_Z1 = {("IBTSMC", 1): 3.330e-4, ("IBTSMC", 2): 9.397e-3,
+TUNED_MAX_Z1 = {("IBTSMC", 1): 3.330e-4, ("IBTSMC", 2): 8.118e-3,
                 ("ABTSMC", 1): 1.414e-2, ("ABTSMC", 2): 2.014e-2,
-                ("IBC", 1): 6.123e-4, ("IBC", 2): 1.387e-2}
+                ("IBC", 1): 6.123e-4, ("IBC", 2): 1.133e-2}
 
 
 @pytest.mark.parametrize("kind,case", sorted(TUNED_MAX_Z1))

@@ -34,13 +34,13 @@ from typing import Optional, Sequence
 
 try:  # inside the package
     from .cdv_chain_core import ChainCore, ChainOptions, ChainSpec
-    from .cdv_reference import reference
+    from .cdv_reference import preview_correction, reference
     from .cdv_rrbfnn import RRBFNN, default_centres
     from .cdv_state_estimator import StateEstimator
     from ..plant import cdv_plant_model as plant
 except ImportError:  # inside an FMU, where the modules are top-level
     from cdv_chain_core import ChainCore, ChainOptions, ChainSpec
-    from cdv_reference import reference
+    from cdv_reference import preview_correction, reference
     from cdv_rrbfnn import RRBFNN, default_centres
     from cdv_state_estimator import StateEstimator
     import cdv_plant_model as plant
@@ -97,6 +97,9 @@ PAPER_GAINS: dict[str, float] = {
     # D13 (lever sample_rule): the controller's sample period declared, s (0 = the
     # communication step, known from the first doStep on)
     "sample_period": 0.0,
+    # D14 (lever): the preview of a built-in reference, the kernel's half-width w, s (0 = the
+    # printed x1d, whose acceleration steps)
+    "ref_preview": 0.0,
 }
 PAPER_LEVERS: dict[str, bool] = {"true_chain": False, "exact_derivatives": False,
                                  "sampled_do_rate": False, "clamp_integral": False, "aw_start": False,
@@ -151,6 +154,10 @@ _TUNED_COMMON = {
     # D13: gains made for the communication step (a longer step than the tuning's 1.67 ms
     # slows the inner loops and caps the observers; at the scenarios' 1 ms nothing changes)
     "sample_rule": True,
+    # D14 (2026-12-23): the built-in reference previewed, its acceleration steps (Case 2 at 5
+    # and 15 s) smoothed over +-1 s (x1r within 0.08 cm of x1d): the jerk's impulse, which no
+    # 4th-order chain follows, becomes a bump of 0.4 m/s^3; the realistic Case 2 4.11 -> 3.63 cm
+    "ref_preview": 1.0,
     # q2 = 0.01 on the vehicle's axis (0.05 before): sensors slower than the controller
     # leave the vehicle's axis to fewer or older samples, and 0.05 made the torque noise
     # 141 / 149 N.m RMS behind a 100 Hz suite with the row-2 noise (0.01: 97 / 120 N.m) and
@@ -180,7 +187,7 @@ _POSITIVE = {"k1", "k2", "k3", "k4", "k5", "k6", "lambda", "tau", "sigma", "Psi"
              "est_jump_level", "est_jump_window", "est_jump_hold"}
 #: gains that must be >= 0
 _NONNEGATIVE = ("leakage", "shaping_T", "act_bw", "est_q_acc", "est_q2", "est_q4", "est_q6",
-                "est_radius_rate", "sample_period",
+                "est_radius_rate", "sample_period", "ref_preview",
                 *(f"est_delay{_i}" for _i in range(1, 7)))
 
 GAIN_DOC = {
@@ -290,6 +297,12 @@ GAIN_DOC.update({
                      "(its communication step): the gains are made for it from the start, "
                      "the first command included; 0 = from the first doStep on (the command "
                      "held over the first step is made with the preset's gains)",
+    "ref_preview": "preview of the built-in reference (trajectory_case 1, 2), s: the half-width "
+                   "w of a smooth kernel that the chain's reference x1d is convolved with "
+                   "(cubics unchanged), so that Case 2's acceleration steps become transitions "
+                   "over [t_j - w, t_j + w] (x1r within 0.004 * 0.2 * w^2 m of x1d; the outputs "
+                   "z1 and the metrics stay against x1d); 0 = off = paper; no effect on an "
+                   "external reference (trajectory_case 0), whose future is unknown",
     "est_sigma_pos": "state estimator: design noise (per sample) of the measured positions "
                      "x1 (m), x3, x5 (rad)",
     "est_sigma_rate": "state estimator: design noise (per sample) of the measured rates "
@@ -766,7 +779,8 @@ class Controller:
     def output(self, t: float, x: Sequence[float],
                ref: Optional[tuple[float, float, float]] = None,
                tau_s: Optional[float] = None) -> dict:
-        if ref is None:
+        builtin = ref is None
+        if builtin:
             if self.case == 0:
                 raise ValueError("trajectory_case = 0 needs an external reference")
             ref = reference(t, self.case)
@@ -807,6 +821,10 @@ class Controller:
                     unc, wts = {2: dh[0], 4: dh[1]}, {2: w2, 4: w4}
         ref = self._reference_step(t, ref)
         ref_d = ref
+        if builtin and self.vals["ref_preview"] > 0.0:   # D14: x1d convolved near its switches
+            c = preview_correction(t, self.case, self.vals["ref_preview"], self.core.n)
+            if c is not None:
+                ref = (ref[0] + c[0], ref[1] + c[1], ref[2] + c[2], *c[3:])
         T = self.vals["shaping_T"]
         if T > 0.0:
             ref = self._shaped(t, x, ref, T)
