@@ -387,6 +387,7 @@ ABLATION = {
     "without D4 (no transient shaping)": {"shaping_T": 0.0},
     "without D5 (paper gains)": {"k1": 12.0, "k2": 2.5, "k3": 2.0, "tau": 5.0, "lambda": 15.0,
                                   "lambda2": 15.0},
+    "without D14 (no preview of the reference)": {"ref_preview": 0.0},
 }
 
 
