@@ -119,3 +119,19 @@ def test_the_outputs_stay_against_the_printed_reference():
 def test_bad_half_width_is_refused():
     with pytest.raises(ValueError, match="ref_preview"):
         cc.make_controller("IBTSMC", "tuned", 2, ref_preview=-1.0)
+
+
+def test_an_external_reference_is_not_previewed():
+    """trajectory_case 0: the importer's x1d is used as given (its future is unknown), with or
+    without the lever: the same commands, bit for bit, across Case 2's 15 s step."""
+    def run(w):
+        k = cc.make_controller("IBTSMC", "tuned", 0, ref_preview=w)
+        x = [13.4, 1.0, 0.0, 0.0, 0.0, 0.0]
+        k.reset(14.9, x)
+        us = []
+        for i in range(200):
+            t = 14.9 + i * 1e-3
+            us.append(k.output(t, x, ref.reference(t, 2))["u"])
+            k.advance(t, 1e-3)
+        return us
+    assert run(1.0) == run(0.0)
