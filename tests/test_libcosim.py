@@ -118,15 +118,15 @@ def test_libcosim_runs_each_case_and_controller(exported, closed_loop, case, ctr
     assert np.max(np.abs(x_lib - x_jac)) <= 1e-8
     # against the project's default (Gauss-Seidel, no delay): the one-step delay of u is a
     # small, bounded perturbation
-    # (measured 0.31 mm at most, Case 2 with I-BTSMC; 2.8 mm before the radius scale's joint
-    # filter)
+    # (measured 0.23 mm at most, Case 2 with I-BC; 0.31 mm before D14, 2.8 mm before the radius
+    # scale's joint filter)
     assert np.max(np.abs(x_lib - x_gs)) <= 5e-3
     w = np.arange(n) * 1e-3 >= t_end / 2
     z_lib = np.max(np.abs(lib[("controller", "z1")][:n][w]))
     z_gs = np.max(np.abs(gs[("controller", "z1")][:n][w]))
     assert abs(z_lib - z_gs) <= 1e-3
     if (case, ctrl) == FULL:  # the whole window [10, 20] s was compared (measured: the
-        assert w.sum() >= 10000   # one-step delay costs 0.31 mm, 0.971 cm against 0.940 cm)
+        assert w.sum() >= 10000   # one-step delay costs 0.15 mm, 0.827 cm against 0.812 cm)
 
 
 @pytest.mark.parametrize("case,ctrl", CASES)
