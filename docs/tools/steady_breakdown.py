@@ -8,6 +8,7 @@ the wrappers add about 0.2 us per call), and the compiled straight-line function
 timed alone on the inputs of the last step (the best of 5 timeit repeats).
 
     python docs/tools/steady_breakdown.py [--controller IBTSMC] [--warmup 3000] [--steps 6000]
+    python docs/tools/steady_breakdown.py --plain     # the whole step alone, no wrappers
 
 Instructions per step, which do not depend on the load of a shared machine (an A/B of two
 trees that times cannot resolve): the steps alone under callgrind, Collected / steps,
@@ -152,7 +153,21 @@ def main(argv=None) -> None:
                     help="only the steps, inside eval(): the region that callgrind's "
                     "--toggle-collect=builtin_eval counts (instructions per step, see the "
                     "module docstring)")
+    ap.add_argument("--plain", action="store_true",
+                    help="only the whole step, without the wrappers: the median over 7 blocks "
+                    "of --steps / 3 steps, in us")
     a = ap.parse_args(argv)
+    if a.plain:
+        _, _, run = steady_pair(a.controller, a.warmup)
+        n = max(1, a.steps // 3)
+        blocks = []
+        for _ in range(7):
+            t0 = time.perf_counter()
+            run(n)
+            blocks.append((time.perf_counter() - t0) / n * 1e6)
+        blocks.sort()
+        print(f"steady step in process: median {blocks[3]:.1f} us (blocks {blocks[0]:.1f}-{blocks[-1]:.1f})")
+        return
     if a.count_only:
         _, _, run = steady_pair(a.controller, a.warmup)
         eval("run(n)", {"run": run, "n": a.steps})
