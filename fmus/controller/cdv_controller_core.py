@@ -34,13 +34,13 @@ from typing import Optional, Sequence
 
 try:  # inside the package
     from .cdv_chain_core import ChainCore, ChainOptions, ChainSpec
-    from .cdv_reference import preview_correction, reference
+    from .cdv_reference import acceleration_steps, preview_correction, reference
     from .cdv_rrbfnn import RRBFNN, default_centres
     from .cdv_state_estimator import StateEstimator
     from ..plant import cdv_plant_model as plant
 except ImportError:  # inside an FMU, where the modules are top-level
     from cdv_chain_core import ChainCore, ChainOptions, ChainSpec
-    from cdv_reference import preview_correction, reference
+    from cdv_reference import acceleration_steps, preview_correction, reference
     from cdv_rrbfnn import RRBFNN, default_centres
     from cdv_state_estimator import StateEstimator
     import cdv_plant_model as plant
@@ -614,6 +614,9 @@ class Controller:
         self.kind = kind
         self.vals = dict(vals)
         self.case = trajectory_case
+        # D14: the half-width of the preview, where the built-in reference has steps to smooth
+        self._preview = (float(vals["ref_preview"]) if vals["ref_preview"] > 0.0
+                         and acceleration_steps(trajectory_case) else 0.0)
         self.p = params or plant.PlantParams()
         self.true_chain = bool(vals["true_chain"])
         self.mon = {"phi4": 0.0, "d4_hat": 0.0}
@@ -821,8 +824,8 @@ class Controller:
                     unc, wts = {2: dh[0], 4: dh[1]}, {2: w2, 4: w4}
         ref = self._reference_step(t, ref)
         ref_d = ref
-        if builtin and self.vals["ref_preview"] > 0.0:   # D14: x1d convolved near its switches
-            c = preview_correction(t, self.case, self.vals["ref_preview"], self.core.n)
+        if builtin and self._preview:   # D14: x1d convolved near its switches
+            c = preview_correction(t, self.case, self._preview, self.core.n)
             if c is not None:
                 ref = (ref[0] + c[0], ref[1] + c[1], ref[2] + c[2], *c[3:])
         T = self.vals["shaping_T"]
