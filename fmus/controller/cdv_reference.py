@@ -10,8 +10,6 @@ controller tracks instead the reference convolved with a smooth kernel of half-w
 differs from x1d only within w of each switch."""
 from __future__ import annotations
 
-from fractions import Fraction
-
 #: the instants at which Case 2's pieces meet (s): t <= 5 the first piece, t > 15 the last
 CASE2_SWITCHES = (5.0, 15.0)
 
@@ -42,7 +40,7 @@ def reference(t: float, case: int) -> tuple[float, float, float]:
 # chain's order. Polynomials as coefficient lists, lowest power first, exact until the float.
 
 def _mul(a, b):
-    r = [Fraction(0)] * (len(a) + len(b) - 1)
+    r = [0 * a[0]] * (len(a) + len(b) - 1)
     for i, x in enumerate(a):
         for j, y in enumerate(b):
             r[i + j] += x * y
@@ -50,8 +48,8 @@ def _mul(a, b):
 
 
 def _at(a, s):
-    """The polynomial's value at s (exact for a Fraction s; no builtin sum in the FMUs)."""
-    v = Fraction(0)
+    """The polynomial's value at s (exact for Fractions; no builtin sum in the FMUs)."""
+    v = 0 * a[0]
     for c in reversed(a):
         v = v * s + c
     return v
@@ -59,14 +57,16 @@ def _at(a, s):
 
 def _integral(a):
     """The antiderivative that vanishes at s = -1."""
-    r = [Fraction(0)] + [c / (i + 1) for i, c in enumerate(a)]
+    r = [0 * a[0]] + [c / (i + 1) for i, c in enumerate(a)]
     r[0] = -_at(r, -1)
     return r
 
 
 def _kernel_polynomials(order: int = 6):
     """[C, C', C'' + H, kappa, kappa', ...] up to the `order`-th derivative of c, with
-    C = c + H s^2 / 2 and C' = c' + H s, as float coefficient lists."""
+    C = c + H s^2 / 2 and C' = c' + H s, as float coefficient lists (computed in exact
+    fractions on first use: a run without a preview does not pay for it)."""
+    from fractions import Fraction
     bump = [Fraction(1)]
     for _ in range(4):
         bump = _mul(bump, [Fraction(1), Fraction(0), Fraction(-1)])
@@ -87,7 +87,7 @@ def _kernel_polynomials(order: int = 6):
     return [[float(c) for c in p] for p in polys]
 
 
-_KERNEL = _kernel_polynomials()
+_KERNEL: list = []
 
 
 def _horner(p, s: float) -> float:
@@ -122,6 +122,8 @@ def preview_correction(t: float, case: int, w: float, order: int):
             continue
         if out is None:
             out = [0.0] * (order + 1)
+            if not _KERNEL:
+                _KERNEL.extend(_kernel_polynomials())
         after = s > 0.0   # t = t_j belongs to the first piece, as in `reference`
         out[0] += da * w * w * (_horner(_KERNEL[0], s) - (0.5 * s * s if after else 0.0))
         if order >= 1:
