@@ -11,7 +11,7 @@ import pytest
 from cdvsim.fmus.controller import cdv_controller_core as cc
 from cdvsim.fmus.controller import cdv_state_estimator as se
 from cdvsim.fmus.plant import cdv_plant_model as pm
-from cdvsim.master import analyze, run_cmd
+from cdvsim.master import analyze, loop, run_cmd
 
 H = 1e-3
 
@@ -223,3 +223,25 @@ def test_wheel_damping_within_the_rows_bound_does_not_save_an_escaping_wheel():
         assert analyze.wheel_zero_dynamics(p, deviation=0.02, damping=c)["escape_t"] is not None
     held = analyze.wheel_zero_dynamics(p, deviation=0.2, damping=10.0)
     assert held["escape_t"] is None and held["max_x4"] < 3.0
+
+
+def test_limit_rule_scales_the_integral_gain_for_a_weaker_winch():
+    """D15: below TAU_M_DESIGN the integral surface's lambda times (tau_m / 500)^2; at 500 N.m
+    and above, or with the lever off (paper), the same gains."""
+    v = cc.preset_values("IBTSMC", "tuned")
+    assert v["limit_rule"] and not cc.preset_values("IBTSMC", "paper")["limit_rule"]
+    assert cc.limit_scaled(v) is v and cc.limit_scaled(dict(v, tau_m=800.0))["lambda"] == v["lambda"]
+    w = cc.limit_scaled(dict(v, tau_m=300.0))
+    assert w["lambda"] == v["lambda"] * 0.36 and w["tau"] == v["tau"]
+    assert cc.limit_scaled(dict(v, tau_m=300.0, limit_rule=False))["lambda"] == v["lambda"]
+
+
+def test_a_300_nm_winch_told_tracks_case_2_past_the_switch():
+    """At 300 N.m, told (tau_m = 300), the tuned I-BTSMC's integral wound up at Case 2's 15 s
+    switch and diverged (27 m at 17 s, measured with limit_rule=false); with D15 it stays
+    within 2 cm over [15, 17] s (measured 1.29 cm; 1.29 cm over [10, 20] s)."""
+    r = loop.simulate_closed_loop("IBTSMC", "tuned", 2, t_end=17.0,
+                                  plant_params=pm.PlantParams(tau_max=300.0), tau_m=300.0)
+    w = r["t"] >= 15.0
+    assert np.isnan(r["failed_at"])
+    assert np.max(np.abs(r["x"][w, 0] - r["ref"][w, 0])) <= 0.02

@@ -114,7 +114,7 @@ PAPER_LEVERS: dict[str, bool] = {"true_chain": False, "exact_derivatives": False
                                      "use_terminal_term", "use_integral")},
                                  # (new levers after the others: the FMU's value references
                                  # of the earlier ones stay)
-                                 "ref_rates": False, "sample_rule": False}
+                                 "ref_rates": False, "sample_rule": False, "limit_rule": False}
 
 #: tuned = paper + these named deviations (docs/reproduction.md "## Controllers" measures each):
 #: D1 true_chain, D2 exact_derivatives, D4 shaping_T, D5 gains, D6 state estimator (issue 9;
@@ -154,6 +154,10 @@ _TUNED_COMMON = {
     # D13: gains made for the communication step (a longer step than the tuning's 1.67 ms
     # slows the inner loops and caps the observers; at the scenarios' 1 ms nothing changes)
     "sample_rule": True,
+    # D15 (2026-12-23): a winch weaker than the 500 N.m the gains were made for, told by
+    # tau_m: the integral surface's lambda times (tau_m / 500)^2 (at 300 N.m told, Case 2
+    # diverged; 1.29 cm, 2.10 behind the row-2 noise); at 500 N.m and above nothing changes
+    "limit_rule": True,
     # D14 (2026-12-23): the built-in reference previewed, its acceleration steps (Case 2 at 5
     # and 15 s) smoothed over +-1 s (x1r within 0.08 cm of x1d): the jerk's impulse, which no
     # 4th-order chain follows, becomes a bump of 0.4 m/s^3; the realistic Case 2 4.11 -> 3.63 cm
@@ -281,6 +285,10 @@ LEVER_DOC = {
                    "actuator its lag shares that budget), every observer bandwidth times h "
                    "<= 1, and the robust terms' slope at z = 0 at most the inner loop's "
                    "bandwidth (their layer no thinner; lever)",
+    "limit_rule": "a torque limit tau_m below TAU_M_DESIGN = 500 N.m (the paper's, which "
+                  "the tuned gains are made for): the integral sliding surface's lambda "
+                  "scaled by (tau_m / 500)^2, so that the integral winds up less while a "
+                  "weaker winch saturates (lever)",
     "est_delay_id": "with state_estimator and no est_delay declared: identify the winch "
                     "channels' latency online (up to 12 ms) from the measured winch rate's "
                     "increments against the model's of the steps before, and fuse x5, x6 as "
@@ -348,6 +356,8 @@ for _i in range(1, 7):
 #: act_bw: the inner loops' bandwidth (tau + lambda, or k6) at most this fraction of the
 #: actuator's 2 pi act_bw (the cascade rule: an inner loop well inside the actuator's bandwidth)
 ACT_SEPARATION = 0.1
+#: D15 limit_rule: the torque limit (N.m) the tuned gains are made for (the paper's tau_m)
+TAU_M_DESIGN = 500.0
 #: est_jump_lambda acts while the estimator's fast-gain weight on the vehicle's axis exceeds
 #: this (it is 1 at a detection and decays with est_jump_hold: for 0.6 s after the last one)
 JUMP_LAMBDA_WEIGHT = 0.05
@@ -441,6 +451,20 @@ def actuator_scaled(vals: dict, kind: str) -> dict:
         return vals
     _, w_inner = _inner_loop(vals, kind)
     return _scale_inner(vals, kind, min(1.0, ACT_SEPARATION * 2.0 * math.pi * bw / w_inner))
+
+
+def limit_scaled(vals: dict) -> dict:
+    """D15 (lever limit_rule): the gains for a torque limit tau_m below TAU_M_DESIGN, with
+    the integral sliding surface's lambda (1/s) times (tau_m / TAU_M_DESIGN)^2; `vals` as
+    `actuator_scaled` returns them. The integral of s = z + lambda I winds up while the
+    command is saturated, and a weaker winch saturates longer at Case 2's 15 s switch: at
+    300 N.m told, the tuned I-BTSMC diverged (lambda = 10..15 tracked, 18 and 22 diverged;
+    the rule's 10.8: 1.29 cm, 2.10 cm behind the row-2 noise). I-BC has no integral surface.
+    At TAU_M_DESIGN and above: unchanged (the same dict)."""
+    tm = vals["tau_m"]
+    if not vals["limit_rule"] or tm >= TAU_M_DESIGN:
+        return vals
+    return dict(vals, **{"lambda": vals["lambda"] * (tm / TAU_M_DESIGN) ** 2})
 
 
 def _sample_lag(vals: dict, h: float) -> float:
@@ -640,7 +664,7 @@ class Controller:
         # D13: the gains for the sample period; until a step longer than h_design arrives, the
         # preset's (advance() rebuilds the chain for a longer one)
         self._sample_rule = bool(vals["sample_rule"])
-        self.h_design = sample_free(actuator_scaled(vals, kind), kind)
+        self.h_design = sample_free(limit_scaled(actuator_scaled(vals, kind)), kind)
         self.sample_note = None   # what the last rebuild for a longer step changed (logged)
         h0 = vals["sample_period"]
         if self._sample_rule and h0 > self.h_design:   # declared: the gains for it at once
@@ -690,7 +714,7 @@ class Controller:
         actuator's scaling, D8) and, for a sample period h (D13; None: the parameters' own),
         sample_scaled."""
         vals, kind, opt = self.vals, self.kind, self._opt
-        g = actuator_scaled(vals, kind)
+        g = limit_scaled(actuator_scaled(vals, kind))
         if h is not None:
             g = sample_scaled(g, kind, h)
         gains = _core_gains(g, self.true_chain)
