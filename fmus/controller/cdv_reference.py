@@ -10,6 +10,8 @@ controller tracks instead the reference convolved with a smooth kernel of half-w
 differs from x1d only within w of each switch."""
 from __future__ import annotations
 
+import math
+
 #: the instants at which Case 2's pieces meet (s): t <= 5 the first piece, t > 15 the last
 CASE2_SWITCHES = (5.0, 15.0)
 
@@ -99,10 +101,11 @@ def _horner(p, s: float) -> float:
 
 def acceleration_steps(case: int) -> tuple:
     """((t_j, da_j), ...): the instants at which the built-in reference's acceleration steps
-    and the steps (m/s^2), from `reference` itself (its pieces' accelerations are constant)."""
+    and the steps (m/s^2), from `reference` itself: the next piece's acceleration just after
+    t_j less this piece's at t_j."""
     if case != 2:
         return ()
-    return tuple((tj, reference(tj + 1.0, case)[2] - reference(tj, case)[2])
+    return tuple((tj, reference(math.nextafter(tj, math.inf), case)[2] - reference(tj, case)[2])
                  for tj in CASE2_SWITCHES)
 
 
