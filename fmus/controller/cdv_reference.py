@@ -10,8 +10,6 @@ controller tracks instead the reference convolved with a smooth kernel of half-w
 differs from x1d only within w of each switch."""
 from __future__ import annotations
 
-import math
-
 #: the instants at which Case 2's pieces meet (s): t <= 5 the first piece, t > 15 the last
 CASE2_SWITCHES = (5.0, 15.0)
 
@@ -101,11 +99,12 @@ def _horner(p, s: float) -> float:
 
 def acceleration_steps(case: int) -> tuple:
     """((t_j, da_j), ...): the instants at which the built-in reference's acceleration steps
-    and the steps (m/s^2), from `reference` itself: the next piece's acceleration just after
-    t_j less this piece's at t_j."""
+    and the steps (m/s^2), from `reference` itself: the next piece's acceleration 1 ms after
+    t_j (inside that piece; each piece's acceleration is a constant) less this piece's at t_j.
+    (Not math.nextafter: the FMUs run on Python 3.8 too, tests/test_c_host.py.)"""
     if case != 2:
         return ()
-    return tuple((tj, reference(math.nextafter(tj, math.inf), case)[2] - reference(tj, case)[2])
+    return tuple((tj, reference(tj + 1e-3, case)[2] - reference(tj, case)[2])
                  for tj in CASE2_SWITCHES)
 
 
