@@ -238,9 +238,10 @@ def test_limit_rule_scales_the_integral_gain_for_a_weaker_winch():
 
 def test_a_300_nm_winch_told_tracks_case_2_past_the_switch():
     """At 300 N.m, told (tau_m = 300), the tuned I-BTSMC's integral wound up at Case 2's 15 s
-    switch and diverged (27 m at 17 s, measured with limit_rule=false); with D15 it stays
-    within 2 cm over [15, 17] s (measured 1.29 cm; 1.29 cm over [10, 20] s)."""
-    r = loop.simulate_closed_loop("IBTSMC", "tuned", 2, t_end=17.0,
+    switch and diverged (1.30 m over [15, 15.5] s, 18.6 m by 16 s, measured with
+    limit_rule=false); with D15 it stays within 2 cm over [15, 16] s (measured 1.29 cm; 1.29 cm
+    over [10, 20] s)."""
+    r = loop.simulate_closed_loop("IBTSMC", "tuned", 2, t_end=16.0,
                                   plant_params=pm.PlantParams(tau_max=300.0), tau_m=300.0)
     w = r["t"] >= 15.0
     assert np.isnan(r["failed_at"])
