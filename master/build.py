@@ -209,10 +209,13 @@ def _add_loader(entries: dict[str, bytes], loader: bytes, platform: str) -> None
         entries[name] = loader
 
 
-def _normalise(fmu: Path, loader: bytes | None = None, platform: str = "linux64") -> None:
-    """Rewrite the archive so that it depends on its content only (and put the loader in)."""
+def _normalise(fmu: Path, loader: bytes | None = None, platform: str = "linux64",
+               extra: dict | None = None) -> None:
+    """Rewrite the archive so that it depends on its content only (and put the loader and the
+    `extra` entries, name -> bytes, in)."""
     with zipfile.ZipFile(fmu) as zf:
         entries = {i.filename: zf.read(i.filename) for i in zf.infolist() if not i.is_dir()}
+    entries.update(extra or {})
     if loader is not None:
         _add_loader(entries, loader, platform)
     md = entries["modelDescription.xml"].decode("utf-8")
@@ -315,7 +318,8 @@ def _build_here(name: str, out_dir: Path, fmi_version: int = 2, loader: bool = T
                 raise RuntimeError(f"{name}: pythonfmu wrote no binaries/ (pythonfmu imported "
                                    f"from {Path(sys.modules['pythonfmu'].__file__).parent})")
         platform = FMI_ABI[fmi_version][3]
-        _normalise(target, compile_loader(fmi_version) if loader else None, platform)
+        _normalise(target, compile_loader(fmi_version) if loader else None, platform,
+                   extra={SOURCES_ENTRY: sources_digest(name, fmi_version).encode()})
         final = out_dir / f"{name}.fmu"
         tmp_final = out_dir / f".{name}.fmu.{os.getpid()}.part"  # parallel builds do not collide
         shutil.copyfile(target, tmp_final)
@@ -394,15 +398,36 @@ def _stage(src: FmuSource, stage: Path, fmi_version: int) -> list[Path]:
     return [shell] + staged
 
 
-def sources_mtime(name: str) -> float:
-    return max(f.stat().st_mtime for f in
-               _source(name).files() + [LOADER_DIR / f for f in LOADER_FILES])
+#: the FMU's entry that names the sources it was built from (sources_digest)
+SOURCES_ENTRY = "resources/cdvsim_sources.sha256"
+
+
+def sources_digest(name: str, fmi_version: int = 2) -> str:
+    """SHA-256 of the FMU's sources (its script, its modules and the loader's files, by name
+    and content) and of the FMI version: what ensure_fmu compares with the digest the FMU
+    carries. By content, not by time: two installs of the project (two venvs, an upgrade and a
+    downgrade) share the per-user build folder, and an FMU newer than another tree's sources
+    is not built from them."""
+    h = hashlib.sha256(f"FMI {fmi_version}\0".encode())
+    for f in sorted(_source(name).files() + [LOADER_DIR / f for f in LOADER_FILES]):
+        h.update(f.relative_to(FMUS_DIR).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def built_from(fmu: Path) -> str | None:
+    """The sources digest an FMU built here carries, or None (not such an FMU, unreadable)."""
+    try:
+        with zipfile.ZipFile(fmu) as zf:
+            return zf.read(SOURCES_ENTRY).decode("ascii")
+    except (OSError, KeyError, zipfile.BadZipFile, UnicodeDecodeError):
+        return None
 
 
 def ensure_fmu(name: str, cache_dir: Path) -> Path:
-    """The FMU `name` in cache_dir, (re)built when missing or older than its sources."""
+    """The FMU `name` (FMI 2.0) in cache_dir, (re)built when missing or built from other
+    sources than this tree's (sources_digest)."""
     fmu = Path(cache_dir) / f"{name}.fmu"
-    if not fmu.exists() or fmu.stat().st_mtime < sources_mtime(name):
+    if built_from(fmu) != sources_digest(name):
         build_fmu(name, cache_dir)
     return fmu
 

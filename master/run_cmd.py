@@ -42,7 +42,7 @@ class Prepared:
 
 def resolve_fmus(sc) -> dict[str, Path]:
     """The FMU file of every component: project FMUs are built on demand (when missing or
-    older than their sources) into the build folder; other names are paths to .fmu files,
+    built from other sources, build.ensure_fmu) into the build folder; other names are paths to .fmu files,
     relative to the scenario file."""
     out = {}
     for inst, c in sc.components.items():

@@ -31,13 +31,26 @@ def test_cli_build_unknown_fmu_exits_2(tmp_path, capsys):
     assert len(err) == 1 and "NoSuchFmu" in err[0]
 
 
-def test_ensure_fmu_rebuilds_when_older_than_sources(tmp_path):
-    fmu = build.ensure_fmu("CableDrivenVehicle", tmp_path)
-    stamp = fmu.stat().st_mtime
-    assert build.ensure_fmu("CableDrivenVehicle", tmp_path).stat().st_mtime == stamp  # fresh: kept
+def test_ensure_fmu_rebuilds_when_built_from_other_sources(tmp_path):
+    """By the sources' content, not by time: an FMU of another tree (two venvs sharing the
+    per-user build folder; here its digest rewritten) is rebuilt even when it is newer than
+    this tree's sources, and this tree's FMU is kept even when it looks older."""
     import os
-    os.utime(fmu, (0, 0))  # older than its sources
-    assert build.ensure_fmu("CableDrivenVehicle", tmp_path).stat().st_mtime > 0
+    fmu = build.ensure_fmu("CableDrivenVehicle", tmp_path)
+    assert build.built_from(fmu) == build.sources_digest("CableDrivenVehicle")
+    assert build.sources_digest("CableDrivenVehicle", 3) != build.sources_digest("CableDrivenVehicle")
+    os.utime(fmu, (0, 0))
+    assert build.ensure_fmu("CableDrivenVehicle", tmp_path).stat().st_mtime == 0  # kept
+    with zipfile.ZipFile(fmu) as zf:
+        entries = {i.filename: zf.read(i.filename) for i in zf.infolist()}
+    entries[build.SOURCES_ENTRY] = b"0" * 64          # built from other sources
+    with zipfile.ZipFile(fmu, "w") as zf:
+        for name, data in entries.items():
+            zf.writestr(name, data)
+    assert build.ensure_fmu("CableDrivenVehicle", tmp_path).stat().st_mtime > 0   # rebuilt
+    assert build.built_from(fmu) == build.sources_digest("CableDrivenVehicle")
+    fmu.write_bytes(b"not a zip")                     # unreadable: rebuilt too
+    assert build.built_from(build.ensure_fmu("CableDrivenVehicle", tmp_path)) is not None
 
 
 def test_cli_build_without_a_c_compiler_exits_2_with_one_line(tmp_path, capsys, monkeypatch):
