@@ -465,9 +465,15 @@ def default_build_dir() -> Path:
 
 
 def ensure_fmus(names, cache_dir: Path | None = None) -> dict[str, Path]:
-    """ensure_fmu for several names (each built at most once), into the default build folder."""
+    """ensure_fmu for several names, into the default build folder: the ones to (re)build in
+    one build process (one interpreter start and loader compilation for all: three FMUs 0.76 s
+    against 0.63 s each)."""
     d = Path(cache_dir) if cache_dir is not None else default_build_dir()
-    return {n: ensure_fmu(n, d) for n in dict.fromkeys(names)}
+    names = list(dict.fromkeys(names))
+    stale = [n for n in names if built_from(d / f"{n}.fmu") != sources_digest(n)]
+    if stale:
+        build_all(d, stale)
+    return {n: d / f"{n}.fmu" for n in names}
 
 
 if __name__ == "__main__":  # python -m cdvsim.master.build OUT_DIR [FLAGS] NAME... (build_all)

@@ -45,12 +45,15 @@ def resolve_fmus(sc) -> dict[str, Path]:
     built from other sources, build.ensure_fmu) into the build folder; other names are paths to .fmu files,
     relative to the scenario file."""
     out = {}
+    project = [c.fmu for c in sc.components.values() if c.fmu in build.FMU_SOURCES]
+    try:
+        built = build.ensure_fmus(project) if project else {}
+    except Exception as err:  # a failing build is not bad input
+        raise BuildError(f"building FMU(s) {', '.join(dict.fromkeys(project))} failed: "
+                         f"{err}") from err
     for inst, c in sc.components.items():
-        if c.fmu in build.FMU_SOURCES:
-            try:
-                out[inst] = build.ensure_fmu(c.fmu, build.default_build_dir())
-            except Exception as err:  # a failing build is not bad input
-                raise BuildError(f"building FMU {c.fmu} failed: {err}") from err
+        if c.fmu in built:
+            out[inst] = built[c.fmu]
             continue
         p = Path(c.fmu).expanduser()
         if not p.is_absolute():
