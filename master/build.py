@@ -426,10 +426,7 @@ def built_from(fmu: Path) -> str | None:
 def ensure_fmu(name: str, cache_dir: Path) -> Path:
     """The FMU `name` (FMI 2.0) in cache_dir, (re)built when missing or built from other
     sources than this tree's (sources_digest)."""
-    fmu = Path(cache_dir) / f"{name}.fmu"
-    if built_from(fmu) != sources_digest(name):
-        build_fmu(name, cache_dir)
-    return fmu
+    return ensure_fmus([name], cache_dir)[name]
 
 
 @functools.lru_cache(maxsize=None)

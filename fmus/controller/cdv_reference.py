@@ -48,7 +48,8 @@ def _mul(a, b):
 
 
 def _at(a, s):
-    """The polynomial's value at s (exact for Fractions; no builtin sum in the FMUs)."""
+    """The polynomial's value at s by Horner's rule, in the coefficients' type (exact for
+    Fractions; no builtin sum in the FMUs)."""
     v = 0 * a[0]
     for c in reversed(a):
         v = v * s + c
@@ -90,13 +91,6 @@ def _kernel_polynomials(order: int = 6):
 _KERNEL: list = []
 
 
-def _horner(p, s: float) -> float:
-    v = 0.0
-    for c in reversed(p):
-        v = v * s + c
-    return v
-
-
 def acceleration_steps(case: int) -> tuple:
     """((t_j, da_j), ...): the instants at which the built-in reference's acceleration steps
     and the steps (m/s^2), from `reference` itself: the next piece's acceleration 1 ms after
@@ -127,11 +121,11 @@ def preview_correction(t: float, case: int, w: float, order: int):
             if not _KERNEL:
                 _KERNEL.extend(_kernel_polynomials())
         after = s > 0.0   # t = t_j belongs to the first piece, as in `reference`
-        out[0] += da * w * w * (_horner(_KERNEL[0], s) - (0.5 * s * s if after else 0.0))
+        out[0] += da * w * w * (_at(_KERNEL[0], s) - (0.5 * s * s if after else 0.0))
         if order >= 1:
-            out[1] += da * w * (_horner(_KERNEL[1], s) - (s if after else 0.0))
+            out[1] += da * w * (_at(_KERNEL[1], s) - (s if after else 0.0))
         if order >= 2:
-            out[2] += da * (_horner(_KERNEL[2], s) - (1.0 if after else 0.0))
+            out[2] += da * (_at(_KERNEL[2], s) - (1.0 if after else 0.0))
         for k in range(3, min(order, len(_KERNEL) - 1) + 1):
-            out[k] += da * _horner(_KERNEL[k], s) / w ** (k - 2)
+            out[k] += da * _at(_KERNEL[k], s) / w ** (k - 2)
     return out
