@@ -706,11 +706,11 @@ def test_case2_behind_sensors_finer_than_row_2_stays_bounded():
     assert res.status == "ok" and err < 0.03
 
 
-def _case2_noise_scaled(scale, t_end=18.0):
-    """Case 2 behind the row-2 noise times `scale`, monolithic, shortened to t_end: (status,
-    max |x1 - x1d| from 14.5 s on)."""
+def _case2_noise_scaled(scale, t_end=18.0, extra=()):
+    """Case 2 behind the row-2 noise times `scale`, monolithic, shortened to t_end, with the
+    `extra` sets: (status, max |x1 - x1d| from 14.5 s on)."""
     from cdvsim.master import run_cmd
-    sets = [f"sensors.sigma{i + 1}={scale * s}" for i, s in enumerate(rh.ISSUE_SIGMA)]
+    sets = [f"sensors.sigma{i + 1}={scale * s}" for i, s in enumerate(rh.ISSUE_SIGMA)] + list(extra)
     prep = run_cmd.shorten(run_cmd.prepare("case2_sensors", None, None, sets), t_end)
     res = run_cmd.execute(prep, "monolithic")
     col = res.columns.index("plant.x1")
@@ -723,11 +723,16 @@ def test_jump_boost_falls_behind_noisier_sensors(monkeypatch):
     """Behind ten times the row-2 noise (1 cm, 10 cm/s, ...) a 100-fold q2 after the 15 s switch
     made Case 2 diverge (97 m over the full run); the boost falls with the square of the noise
     above the design level (1 mm), so there it is 1 (5.3 cm over [10, 20] s, as without the
-    detector). Uncapped, the run leaves the reference between 16 and 18 s (40 m at 18 s)."""
+    detector). Uncapped, the run leaves the reference between 16 and 18 s (40 m at 18 s).
+    With est_jump_q = 100 set (the default until 2026-12-23, now 10); the first run is the
+    default's."""
     st, err = _case2_noise_scaled(10.0)
     assert st == "ok" and err < 0.1
+    q100 = ("controller.est_jump_q=100",)
+    st, err = _case2_noise_scaled(10.0, extra=q100)
+    assert st == "ok" and err < 0.1
     monkeypatch.setattr(se.StateEstimator, "jump_boost", lambda self: self.jump_q)
-    st, err = _case2_noise_scaled(10.0)
+    st, err = _case2_noise_scaled(10.0, extra=q100)
     assert st != "ok" or err > 0.5     # the fall of the boost does the work
 
 

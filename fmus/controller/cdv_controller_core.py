@@ -92,7 +92,10 @@ PAPER_GAINS: dict[str, float] = {
     # est_jump_level standard deviations, est_q2 is multiplied by est_jump_q (the weight then
     # decays with est_jump_hold, s), and the chain's vehicle observer runs at lambda2 times
     # est_jump_lambda
-    "est_jump_q": 100.0, "est_jump_level": 5.0, "est_jump_window": 0.02, "est_jump_hold": 0.2,
+    # est_jump_q 10 since 2026-12-23 (100 before: behind the row-2 noise, 4 of the 100 Case 2
+    # plants of the mismatch row, whose guide wheel stays bounded under perfect tracking,
+    # diverged after the 15 s switch with the 100-fold boost and track with 10)
+    "est_jump_q": 10.0, "est_jump_level": 5.0, "est_jump_window": 0.02, "est_jump_hold": 0.2,
     "est_jump_lambda": 6.0,
     # D13 (lever sample_rule): the controller's sample period declared, s (0 = the
     # communication step, known from the first doStep on)
@@ -144,7 +147,7 @@ _TUNED_COMMON = {
     "est_adaptive": True, "est_do_rate": True, "est_radius": True,
     # D10 (issue 9, jump detection): Case 2's disturbance step (d2 by 2.8 m/s^2 at t = 15 s)
     # met the filter's low disturbance bandwidth (q2 = 0.01, chosen for the noise rows'
-    # torque): q2 times est_jump_q = 100 while the vehicle's innovations show a step
+    # torque): q2 times est_jump_q = 10 while the vehicle's innovations show a step
     "est_jump": True,
     # D11 (latency identification): the winch sensors' latency, when the user declares none
     "est_delay_id": True,
