@@ -92,9 +92,10 @@ PAPER_GAINS: dict[str, float] = {
     # est_jump_level standard deviations, est_q2 is multiplied by est_jump_q (the weight then
     # decays with est_jump_hold, s), and the chain's vehicle observer runs at lambda2 times
     # est_jump_lambda
-    # est_jump_q 10 since 2026-12-23 (100 before: behind the row-2 noise, 4 of the 100 Case 2
-    # plants of the mismatch row, whose guide wheel stays bounded under perfect tracking,
-    # diverged after the 15 s switch with the 100-fold boost and track with 10)
+    # est_jump_q 10 since 2026-12-23 (100 before, and still A-BTSMC's: behind the row-2 noise,
+    # 4 of the 100 Case 2 plants of the mismatch row, whose guide wheel stays bounded under
+    # perfect tracking, diverged with I-BTSMC after the 15 s switch with the 100-fold boost
+    # and track with 10)
     "est_jump_q": 10.0, "est_jump_level": 5.0, "est_jump_window": 0.02, "est_jump_hold": 0.2,
     "est_jump_lambda": 6.0,
     # D13 (lever sample_rule): the controller's sample period declared, s (0 = the
@@ -175,8 +176,10 @@ _TUNED_COMMON = {
 TUNED_DEVIATIONS: dict[str, dict] = {
     "IBTSMC": dict(_TUNED_COMMON),
     # A-BTSMC has no chain observer (estimator_do acts on the d4 monitor only); its own
-    # gains: r_i = 1, tau_i = 10
-    "ABTSMC": dict(_TUNED_COMMON, r_i=1.0, tau_i=10.0),
+    # gains: r_i = 1, tau_i = 10; and D10's 100-fold boost (with 10 its realistic Case 2 went
+    # 6.06 -> 8.56 cm and its noise row 2.72 -> 2.89 cm: without a chain observer the filter's
+    # speed through the step is all it has)
+    "ABTSMC": dict(_TUNED_COMMON, r_i=1.0, tau_i=10.0, est_jump_q=100.0),
     # I-BC: its own last-step gain k6 = tau + lambda of the tuned sliding surface
     "IBC": dict(_TUNED_COMMON, k6=45.0),
 }
