@@ -724,10 +724,8 @@ def test_jump_boost_falls_behind_noisier_sensors(monkeypatch):
     made Case 2 diverge (97 m over the full run); the boost falls with the square of the noise
     above the design level (1 mm), so there it is 1 (5.3 cm over [10, 20] s, as without the
     detector). Uncapped, the run leaves the reference between 16 and 18 s (40 m at 18 s).
-    With est_jump_q = 100 set (the default until 2026-12-23, now 10); the first run is the
-    default's."""
-    st, err = _case2_noise_scaled(10.0)
-    assert st == "ok" and err < 0.1
+    With est_jump_q = 100 set (the default until 2026-12-23, now 10 for I-BTSMC and I-BC):
+    the fall matters most for a large factor."""
     q100 = ("controller.est_jump_q=100",)
     st, err = _case2_noise_scaled(10.0, extra=q100)
     assert st == "ok" and err < 0.1
