@@ -12,13 +12,11 @@ than 1 m.
 from __future__ import annotations
 
 import argparse
-import math
 import tempfile
-from multiprocessing import Pool
 from pathlib import Path
 
-from cdvsim.master import run_cmd
-from cdvsim.master.robustness import DIVERGED_M as DIVERGED
+from grid import cm, print_table, run_all, true_error
+
 from cdvsim.master.scenario import find_scenario
 
 CONTROLLERS = ("IBTSMC", "ABTSMC", "IBC")
@@ -39,12 +37,7 @@ def jacobi_copy(case: str, folder: Path) -> Path:
 def cell(job):
     path, controller, h, declared = job
     sets = [f"controller.sample_period={2 * h!r}"] if declared else []
-    prep = run_cmd.prepare(path, controller, None, sets, step_size=h)
-    res = run_cmd.execute(prep, mode="monolithic")
-    e = run_cmd.summary(prep, res, "monolithic")["errors"]["x1_true"]["max_abs"]
-    if res.status != "ok" or e is None or not math.isfinite(e) or e > DIVERGED:
-        return job, "diverged"
-    return job, f"{100 * e:.3g}"
+    return job, cm(true_error(path, controller, sets, step_size=h)[1])
 
 
 def main(argv=None) -> None:
@@ -55,19 +48,14 @@ def main(argv=None) -> None:
         paths = {c: str(jacobi_copy(c, Path(tmp))) for c in ("case1", "case2")}
         jobs = [(paths[c], k, h, d) for c in paths for k in CONTROLLERS for h in STEPS
                 for d in (False, True) if not (h == STEPS[0] and d)]
-        with Pool(a.workers) as pool:
-            out = dict(pool.imap_unordered(cell, jobs))
+        out = run_all(cell, jobs, a.workers)
     print("max |x1 - x1d| in cm over [10, 20] s under a Jacobi host: the step as it comes "
           "(2 h declared)\n")
-    head = ["case", "controller"] + [f"{1000 * h:g} ms" for h in STEPS]
-    print("| " + " | ".join(head) + " |")
-    print("|" + "---|" * len(head))
-    for c in paths:
-        for k in CONTROLLERS:
-            row = [c, k] + [out[(paths[c], k, h, False)] if h == STEPS[0] else
-                            f"{out[(paths[c], k, h, False)]} ({out[(paths[c], k, h, True)]})"
-                            for h in STEPS]
-            print("| " + " | ".join(row) + " |")
+    rows = [[c, k] + [out[(paths[c], k, h, False)] if h == STEPS[0] else
+                      f"{out[(paths[c], k, h, False)]} ({out[(paths[c], k, h, True)]})"
+                      for h in STEPS]
+            for c in paths for k in CONTROLLERS]
+    print_table(["case", "controller"] + [f"{1000 * h:g} ms" for h in STEPS], rows)
 
 
 if __name__ == "__main__":

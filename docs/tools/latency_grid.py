@@ -19,11 +19,8 @@ for the undeclared cell):
 from __future__ import annotations
 
 import argparse
-import math
-from multiprocessing import Pool
 
-from cdvsim.master import run_cmd
-from cdvsim.master.robustness import DIVERGED_M as DIVERGED
+from grid import diverged, print_table, run_all, true_error
 
 CONTROLLERS = ("IBTSMC", "ABTSMC", "IBC")
 #: noise name -> the factor on row 2's sigmas (position channels 1 mm / 1 mrad, rates 1 cm/s
@@ -43,15 +40,10 @@ def sets(noise: float, delay: float, declared: bool) -> list[str]:
 
 def cell(job):
     controller, case, noise, delay, declared = job
-    prep = run_cmd.prepare(f"case{case}_sensors", controller, None,
-                           sets(NOISE[noise], delay, declared))
-    res = run_cmd.execute(prep, mode="monolithic")
-    if res.status != "ok":
+    _, e, _ = true_error(f"case{case}_sensors", controller, sets(NOISE[noise], delay, declared))
+    if e is None:
         return job, "failed"
-    e = run_cmd.summary(prep, res, "monolithic")["errors"]["x1_true"]["max_abs"]
-    if e is None or not math.isfinite(e):
-        return job, "failed"
-    return job, (f"diverged ({e:.3g} m)" if e > DIVERGED else f"{100 * e:.3g} cm")
+    return job, (f"diverged ({e:.3g} m)" if diverged(e) else f"{100 * e:.3g} cm")
 
 
 def main(argv=None) -> None:
@@ -62,19 +54,13 @@ def main(argv=None) -> None:
     delays = [float(v) for v in a.delays.split(",")]
     jobs = [(c, case, n, d, dec) for c in CONTROLLERS for case in (1, 2) for n in NOISE
             for d in delays for dec in (False, True)]
-    with Pool(a.workers) as pool:
-        out = dict(pool.imap_unordered(cell, jobs))
+    out = run_all(cell, jobs, a.workers)
     head = ["controller", "case", "noise"]
     for d in delays:
         head += [f"{1000 * d:g} ms", f"{1000 * d:g} ms, declared"]
-    print("| " + " | ".join(head) + " |")
-    print("|" + "---|" * len(head))
-    for c in CONTROLLERS:
-        for case in (1, 2):
-            for n in NOISE:
-                row = [c, str(case), n] + [out[(c, case, n, d, dec)] for d in delays
-                                           for dec in (False, True)]
-                print("| " + " | ".join(row) + " |")
+    print_table(head, [[c, str(case), n] + [out[(c, case, n, d, dec)] for d in delays
+                                            for dec in (False, True)]
+                       for c in CONTROLLERS for case in (1, 2) for n in NOISE])
 
 
 if __name__ == "__main__":

@@ -12,9 +12,8 @@ cm and the RMS applied torque over the same window (metrics' tau_s_rms), N.m.
 from __future__ import annotations
 
 import argparse
-from multiprocessing import Pool
 
-from cdvsim.master import run_cmd
+from grid import print_table, run_all, true_error
 
 VARIANTS = {
     "every channel at 100 Hz": [f"sensors.sample_period{k}=0.01" for k in range(1, 7)],
@@ -27,23 +26,17 @@ VARIANTS = {
 
 def cell(job):
     name, case = job
-    prep = run_cmd.prepare(f"case{case}_sensors", "IBTSMC", None, VARIANTS[name])
-    res = run_cmd.execute(prep, mode="monolithic")
-    if res.status != "ok":
-        return job, "failed"
-    m = run_cmd.summary(prep, res, "monolithic")
-    return job, f"{100 * m['errors']['x1_true']['max_abs']:.3g} cm, {m['tau_s_rms']:.0f} N.m"
+    _, e, m = true_error(f"case{case}_sensors", "IBTSMC", VARIANTS[name])
+    return job, ("failed" if e is None else f"{100 * e:.3g} cm, {m['tau_s_rms']:.0f} N.m")
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args(argv)
-    with Pool(a.workers) as pool:
-        out = dict(pool.imap_unordered(cell, [(n, c) for n in VARIANTS for c in (1, 2)]))
-    print("| sensors (row 2's noise) | Case 1 | Case 2 |\n|---|---|---|")
-    for n in VARIANTS:
-        print(f"| {n} | {out[(n, 1)]} | {out[(n, 2)]} |")
+    out = run_all(cell, [(n, c) for n in VARIANTS for c in (1, 2)], a.workers)
+    print_table(["sensors (row 2's noise)", "Case 1", "Case 2"],
+                [[n, out[(n, 1)], out[(n, 2)]] for n in VARIANTS])
 
 
 if __name__ == "__main__":

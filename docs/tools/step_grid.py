@@ -13,11 +13,8 @@ scenario's window in cm, "diverged" when a run fails or errs by more than 1 m.
 from __future__ import annotations
 
 import argparse
-import math
-from multiprocessing import Pool
 
-from cdvsim.master import run_cmd
-from cdvsim.master.robustness import DIVERGED_M as DIVERGED
+from grid import cm, print_table, run_all, true_error
 
 SCENARIOS = ("case1", "case2", "case1_sensors", "case2_sensors", "point_to_point_sensors",
              "case1_hydraulic", "case2_hydraulic", "case1_realistic", "case2_realistic")
@@ -28,16 +25,7 @@ def cell(job):
     scenario, controller, h, rule = job
     sets = {"default": [], "declared": [f"controller.sample_period={h!r}"],
             "off": ["controller.sample_rule=false"]}[rule]
-    prep = run_cmd.prepare(scenario, controller, None, sets, step_size=h)
-    res = run_cmd.execute(prep, mode="monolithic")
-    e = run_cmd.summary(prep, res, "monolithic")["errors"]["x1_true"]["max_abs"]
-    if res.status != "ok" or e is None or not math.isfinite(e) or e > DIVERGED:
-        return job, None
-    return job, e
-
-
-def _fmt(e) -> str:
-    return "diverged" if e is None else f"{100 * e:.3g}"
+    return job, true_error(scenario, controller, sets, step_size=h)[1]
 
 
 def main(argv=None) -> None:
@@ -48,21 +36,19 @@ def main(argv=None) -> None:
     hs = [float(v) for v in a.steps.split(",")]
     jobs = [(s, c, h, rule) for s in SCENARIOS for c in CONTROLLERS for h in hs
             for rule in (("default",) if h <= 1e-3 else ("default", "declared", "off"))]
-    with Pool(a.workers) as pool:
-        out = dict(pool.imap_unordered(cell, jobs))
+    out = run_all(cell, jobs, a.workers)
     print("max |x1 - x1d| in cm over each scenario's window: the rule as it comes / h declared "
           "(the rule off)\n")
-    head = ["scenario", "controller"] + [f"{1000 * h:g} ms" for h in hs]
-    print("| " + " | ".join(head) + " |")
-    print("|" + "---|" * len(head))
+    rows = []
     for s in SCENARIOS:
         for c in CONTROLLERS:
             row = [s, c]
             for h in hs:
-                on = _fmt(out[(s, c, h, "default")])
-                row.append(on if h <= 1e-3 else f"{on} / {_fmt(out[(s, c, h, 'declared')])} "
-                           f"({_fmt(out[(s, c, h, 'off')])})")
-            print("| " + " | ".join(row) + " |")
+                on = cm(out[(s, c, h, "default")])
+                row.append(on if h <= 1e-3 else f"{on} / {cm(out[(s, c, h, 'declared')])} "
+                           f"({cm(out[(s, c, h, 'off')])})")
+            rows.append(row)
+    print_table(["scenario", "controller"] + [f"{1000 * h:g} ms" for h in hs], rows)
 
 
 if __name__ == "__main__":
