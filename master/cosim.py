@@ -15,8 +15,9 @@ Transfer order
   closes the loop at t_k without delay. Gets and sets of one instance are batched into as few
   FMI calls as the order allows. A cycle in this graph is a true algebraic loop: it is reported
   as `AlgebraicLoopError` naming the variables on the cycle.
-* ``jacobi``: all outputs are read first (with the inputs of the previous communication point),
-  then all inputs are set: every feedthrough path carries one step of delay, as in libcosim.
+* ``jacobi``: all outputs, connected and recorded, are read first (with the inputs of the
+  previous communication point), then all inputs are set: every feedthrough path carries one
+  step of delay, as in libcosim.
 
 External sources (for example the rows of a CSV table) drive inputs with a function of t_k;
 inputs without a source keep their start values.
@@ -210,13 +211,13 @@ class Master:
             for inst in self.slaves:
                 emit("set", inst, pending[inst])
         # recorded-only outputs join the first get of their instance that follows every set
-        # of an input they depend on, or are read at the end
+        # of an input they depend on (under jacobi the first get: everything is read before
+        # anything is set, as libcosim's observers read), or are read at the end
         for o in recorded_only:
             last_set = max((j for j, (k, i, refs) in enumerate(plan)
                             if k == "set" and i == o[0] and set(refs) & set(deps[o])), default=-1)
             if self.algorithm == "jacobi":
-                last_set = max((j for j, (k, i, _) in enumerate(plan) if k == "set" and i == o[0]),
-                               default=-1)
+                last_set = -1
             target = next((j for j, (k, i, _) in enumerate(plan)
                            if k == "get" and i == o[0] and j > last_set), None)
             if target is None:

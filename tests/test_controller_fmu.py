@@ -45,18 +45,32 @@ def test_u_changes_after_set_real_before_any_do_step(fmu_dir, kind):
     f.close()
 
 
-def test_outputs_hold_the_last_sample_until_inputs_are_set(fmu_dir):
-    """After doStep and before any setReal the outputs are those of the last sampling instant
-    (what a Jacobi master such as libcosim reads); setting the inputs re-samples at once."""
-    f = open_fmu(fmu_dir / "IBTSMC.fmu", instance="hold")
+def test_outputs_read_before_the_inputs_are_the_prediction(fmu_dir):
+    """After doStep and before any setReal (what a Jacobi master such as libcosim reads) the
+    outputs are those of the new instant at the estimator's one-step prediction; setting the
+    inputs re-samples at once; without an estimator (the paper preset) they hold the last
+    sample."""
+    f = open_fmu(fmu_dir / "IBTSMC.fmu", instance="ahead")
+    f.set(x1=0.2, x2=0.1)
+    u0, z0 = f.get("u", "z1")
+    f.slave.doStep(currentCommunicationPoint=0.0, communicationStepSize=1e-3)
+    u1, z1 = f.get("u", "z1")
+    # z1 = x1_hat - x1d(1 ms) at the prior: x1 moved by x2 dt = 1e-4 m (and by the model's
+    # acceleration, a few um), the reference by 1 mm
+    assert u1 != u0 and z1 == pytest.approx(0.2 + 1e-4 - (1.0 + 1e-3), abs=2e-5)
+    assert f.get("u", "z1") == [u1, z1]           # read again: the same evaluation
+    f.set(x1=0.21, x2=0.1)                        # the measurement of 1 ms: a new sample
+    u2, z2 = f.get("u", "z1")
+    assert u2 != u1 and z2 > z1 + 5e-5            # the correction moved x1_hat towards 0.21
+    f.close()
+    f = open_fmu(fmu_dir / "IBTSMC.fmu", instance="hold", start={"preset": "paper"})
     f.set(x1=0.2, x2=0.1)
     u0, z0 = f.get("u", "z1")
     f.slave.doStep(currentCommunicationPoint=0.0, communicationStepSize=1e-3)
     assert f.get("u", "z1") == [u0, z0]           # held: no evaluation at t = 1 ms with stale x
     f.set(x1=0.2, x2=0.1)                         # the same values, but a new sample at 1 ms
     u1, z1 = f.get("u", "z1")
-    # z1 = x1_hat - x1d: the state estimator moved x1_hat by x2 dt from the prior (1e-4 m)
-    assert u1 != u0 and z1 == pytest.approx(0.2 - (1.0 + 1e-3), abs=2e-4)
+    assert u1 != u0 and z1 == pytest.approx(0.2 - (1.0 + 1e-3))
     f.close()
 
 

@@ -130,7 +130,7 @@ def test_fast_observer_set_equals_reference_and_switches_bumplessly():
     ctrl, t, x, ref, S = snap[:5]
     core = ctrl.core
     assert core._lams[True][2] == pytest.approx(6.0 * core._lams[False][2])
-    core.S = list(S)
+    core.set_states(list(S))   # (the nominal set, committed: set_fast switches from it)
     core._tau_prev, core._dhat_rate, core.aux = snap[5], dict(snap[6]), dict(snap[7])
     slow = core.evaluate(t, x, ref)
     core.set_fast(True, x)

@@ -114,8 +114,12 @@ def test_libcosim_runs_each_case_and_controller(exported, closed_loop, case, ctr
     assert len(lib[("plant", "x1")]) >= n - 1
     n = min(n, len(lib[("plant", "x1")]))
     x_lib, x_jac, x_gs = (r[("plant", "x1")][:n] for r in (lib, jac, gs))
-    # libcosim's coupling is the Jacobi scheme: the same numbers up to round-off
+    # libcosim's coupling is the Jacobi scheme: the same numbers up to round-off, the
+    # controller's outputs too (both read them after doStep, before the inputs: D16's
+    # evaluation at the estimator's prediction)
     assert np.max(np.abs(x_lib - x_jac)) <= 1e-8
+    for key in (("controller", "z1"), ("controller", "u")):
+        assert np.max(np.abs(lib[key][:n] - jac[key][:n])) <= 1e-8 * max(1.0, np.max(np.abs(jac[key][:n]))), key
     # against the project's default (Gauss-Seidel, no delay): the one-step delay of u is a
     # small, bounded perturbation
     # (measured 0.23 mm at most, Case 2 with I-BC; 0.31 mm before D14, 2.8 mm before the radius

@@ -277,6 +277,7 @@ class ChainCore:
         self.idx = idx
         self.size = k
         self.S = [0.0] * k
+        self._committed = (False, self.S)   # (fast, S) as reset() or advance() left them
         self.aux = {a: 0.0 for a in spec.aux_names}
         self._last = None      # the result of the last output()
         self._tau_prev = 0.0
@@ -379,17 +380,29 @@ class ChainCore:
     def set_fast(self, on: bool, x: Sequence[float]) -> None:
         """Use the fast observer bandwidths (on) or the nominal ones, for the next output() at
         the state x, bumplessly: each switched d_i_hat = phi_i + lambda_i xi_i keeps its value
-        at x (phi_i moves by (lambda_old - lambda_new) xi_i)."""
+        at x (phi_i moves by (lambda_old - lambda_new) xi_i). The switch is made from the
+        states advance() committed and is committed by the next advance(), so that another
+        output() of the same instant (a host that reads before it sets the inputs, then
+        again) switches from the same states: output() stays a function of its inputs."""
         on = bool(on) and self._switching
-        if on == self.fast:
+        fast0, S0 = self._committed
+        if on == fast0:
+            if self.fast != fast0:   # an earlier output() of this instant switched
+                self.fast, self.S = fast0, S0
             return
         xi = self._coords(x)
-        old, new = self._lams[self.fast], self._lams[on]
-        S, idx = self.S, self.idx
+        old, new = self._lams[fast0], self._lams[on]
+        S, idx = list(S0), self.idx
         for i in self._even_inner:
             if new[i] != old[i]:
                 S[idx[f"phi{i}"]] += (old[i] - new[i]) * xi[i - 1]
-        self.fast = on
+        self.fast, self.S = on, S
+
+    def set_states(self, S: list) -> None:
+        """The states S (with the nominal bandwidths), committed as advance() commits them."""
+        self.fast = False
+        self.S = S
+        self._committed = (False, S)
 
     # ------------------------------------------------------------------------------------
     def reset(self, t0: float, x0: Sequence[float]) -> None:
@@ -397,6 +410,7 @@ class ChainCore:
         phi_i(0) = -lambda_i xi_i(0), so that d_i_hat(0) = 0."""
         self.S = [0.0] * self.size
         self.fast = False
+        self._committed = (False, self.S)
         if self.opt.estimator == "IE":
             xi = self._coords(x0)
             for i in range(2, self.n + 1, 2):
@@ -737,6 +751,7 @@ class ChainCore:
             raise FloatingPointError(
                 f"controller state {name} turned non-finite at t = {t + dt:.9g} s")
         self.S = S
+        self._committed = (self.fast, S)
         self._tau_prev = res.tau_s
         if self._sampled:
             self._dhat_prev = self._dhat_pending

@@ -118,7 +118,8 @@ PAPER_LEVERS: dict[str, bool] = {"true_chain": False, "exact_derivatives": False
                                      "use_terminal_term", "use_integral")},
                                  # (new levers after the others: the FMU's value references
                                  # of the earlier ones stay)
-                                 "ref_rates": False, "sample_rule": False, "limit_rule": False}
+                                 "ref_rates": False, "sample_rule": False, "limit_rule": False,
+                                 "read_ahead": False}
 
 #: tuned = paper + these named deviations (docs/reproduction.md "## Controllers" measures each):
 #: D1 true_chain, D2 exact_derivatives, D4 shaping_T, D5 gains, D6 state estimator (issue 9;
@@ -162,6 +163,12 @@ _TUNED_COMMON = {
     # tau_m: the integral surface's lambda times (tau_m / 500)^2 (at 300 N.m told, Case 2
     # diverged; 1.29 cm, 2.10 behind the row-2 noise); at 500 N.m and above nothing changes
     "limit_rule": True,
+    # D16 (2026-12-23): outputs read before the inputs of their instant are set (a Jacobi
+    # host: libcosim) are evaluated at the estimator's one-step prediction, with the torque
+    # the host read booked as applied; held at the last sample instead, Case 2 under a
+    # Jacobi host diverged at 5 and 10 ms (1.22 and 2.02 cm with it). A Gauss-Seidel host
+    # never reads there: every bundled run is byte-identical
+    "read_ahead": True,
     # D14 (2026-12-23): the built-in reference previewed, its acceleration steps (Case 2 at 5
     # and 15 s) smoothed over +-1 s (x1r within 0.08 cm of x1d): the jerk's impulse, which no
     # 4th-order chain follows, becomes a bump of 0.4 m/s^3; the realistic Case 2 4.11 -> 3.63 cm
@@ -295,6 +302,11 @@ LEVER_DOC = {
                   "the tuned gains are made for): the integral sliding surface's lambda "
                   "scaled by (tau_m / 500)^2, so that the integral winds up less while a "
                   "weaker winch saturates (lever)",
+    "read_ahead": "with state_estimator: outputs read after doStep and before the inputs of "
+                  "the new instant are set (a Jacobi host such as libcosim) are evaluated at "
+                  "the estimator's one-step prediction of the state, and the u read there is "
+                  "booked as the applied torque; the measurement set after it corrects the "
+                  "estimator only (false: the outputs of the last sample, held; lever)",
     "est_delay_id": "with state_estimator and no est_delay declared: identify the winch "
                     "channels' latency online (up to 12 ms) from the measured winch rate's "
                     "increments against the model's of the steps before, and fuse x5, x6 as "
@@ -693,6 +705,7 @@ class Controller:
                                       jump_hold=vals["est_jump_hold"],
                                       identify_delay=bool(vals["est_delay_id"]))
         self._do_rate = bool(vals["est_do_rate"]) and self.est is not None
+        self._read_ahead = bool(vals["read_ahead"]) and self.est is not None
         self._radius = bool(vals["est_radius"]) and self.est is not None
         self._ref_rates = bool(vals["ref_rates"]) and self.case == 0
         self.rho = 1.0          # est_radius: the angle scale R_true / R
@@ -773,7 +786,7 @@ class Controller:
         la, lb = old_gains["lambda"], self._chain_gains["lambda"]
         if la != lb and lb > 0.0:
             S[new.idx["I"]] *= la / lb
-        new.S = S
+        new.set_states(S)
         new.aux = dict(old.aux)
         new._tau_prev = old._tau_prev
         new._dhat_prev, new._dhat_rate = old._dhat_prev, dict(old._dhat_rate)
@@ -811,7 +824,7 @@ class Controller:
 
     def output(self, t: float, x: Sequence[float],
                ref: Optional[tuple[float, float, float]] = None,
-               tau_s: Optional[float] = None) -> dict:
+               tau_s: Optional[float] = None, measured: bool = True) -> dict:
         builtin = ref is None
         if builtin:
             if self.case == 0:
@@ -823,8 +836,8 @@ class Controller:
                 if not math.isfinite(v):
                     raise ValueError(f"input {name} = {v} is not finite at t = {t:.9g} s")
         x = list(map(float, x))
-        self._last_call = (t, x, ref, tau_s)
-        key = (t, x, ref)
+        self._last_call = (t, x, ref, tau_s, measured)
+        key = (t, x, ref, measured)
         again = self._again
         if again is not None and again[0] == key:
             # the same instant and inputs, another measured torque (a master that sets tau_s
@@ -839,8 +852,12 @@ class Controller:
             x = [x[0], x[1], r * x[2], r * x[3], r * x[4], r * x[5]]
         unc = wts = None
         if self.est is not None:   # the chain sees the estimate, not the raw measurement
-            self._y = y_raw        # the noise monitor's input: the measurement itself
-            self._est_post = self.est.correct(x, y_raw)
+            if measured:
+                self._y = y_raw        # the noise monitor's input: the measurement itself
+                self._est_post = self.est.correct(x, y_raw)
+            else:                      # read ahead of the measurement: the prior
+                e = self.est
+                self._est_post = (list(e.x), list(e.d), list(e.dd))
             x, dh = self._est_post[0], self._est_post[1]
             if self._do_rate:      # the estimator's uncertainties give the observers' rate
                 # the rate channels' noise as the filter counts it (a slow or late channel
@@ -877,6 +894,27 @@ class Controller:
         self._again = (key, x, ref_d)
         self._ref_rate = ref_d[1]
         return self._outputs(res, x, ref_d, t)
+
+    def can_read_ahead(self) -> bool:
+        """Lever read_ahead (D16): whether output(..., measured=False) is used, and has a
+        prediction to evaluate at (the estimator, once it has predicted)."""
+        return self._read_ahead and self.est.started
+
+    def _measure(self, t: float, x: Sequence[float]) -> None:
+        """The measurement of t when the outputs of t were read before it arrived
+        (output(..., measured=False)): it corrects the estimator only, for its prediction to
+        the next instant; the chain keeps the evaluation whose torque the host applied."""
+        if not math.isfinite(sum(x)):
+            for name, v in zip(("x1", "x2", "x3", "x4", "x5", "x6"), x):
+                if not math.isfinite(v):
+                    raise ValueError(f"input {name} = {v} is not finite at t = {t:.9g} s")
+        y_raw = list(map(float, x))
+        x = y_raw
+        if self._radius:
+            r = self.rho
+            x = [x[0], x[1], r * x[2], r * x[3], r * x[4], r * x[5]]
+        self._y = y_raw
+        self._est_post = self.est.correct(x, y_raw)
 
     def _outputs(self, res, x, ref_d, t) -> dict:
         """The outputs of the chain's result res at the state x the chain used and the
@@ -1066,11 +1104,15 @@ class Controller:
                               for k in range(self.core.n + 1)])
         return self._coef[1]
 
-    def advance(self, t: float, dt: float) -> None:
+    def advance(self, t: float, dt: float, measurement: Optional[Sequence[float]] = None) -> None:
+        """From t to t + dt, from the last output(). `measurement`: the measured x1..x6 of t
+        when that output was read ahead of it (measured = False)."""
         if self._last is None:
             raise RuntimeError("advance() before output()")
         if self._sample_rule and dt > self.h_design:
             self._resample(dt)
+        if measurement is not None:
+            self._measure(t, measurement)
         self._again = None
         self._ref_prev = self._ref_out
         self._shaped_last = self._shaped_out

@@ -65,8 +65,9 @@ class ControllerSlave(fmi.CdvSlave):
 
     KIND = "IBTSMC"
     #: FMU state (cdv_fmi_base): the whole Controller object (captured generically), the
-    #: sample-and-hold cache and the record of explicitly set gains
-    FMU_STATE = ("_explicit", "ctrl", "_cache_key", "_cache", "_stepped")
+    #: outputs' cache and what it holds, and the record of explicitly set gains
+    FMU_STATE = ("_explicit", "ctrl", "_cache_key", "_cache", "_stepped", "_cache_kind",
+                 "_u_kind")
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
@@ -91,13 +92,18 @@ class ControllerSlave(fmi.CdvSlave):
         for name in core.OUTPUT_NAMES:
             # the cached value unless an input, a step or a restore made it stale
             self.output(name, (lambda name=name: self._value(name) if self.dirty
-                               else self._cache[name]), OUT_DOC[name],
+                               else self._cached(name)), OUT_DOC[name],
                         depends_on=() if name == "w" else feed)
         self._units.update(UNITS_NOT_IN_DOC)
         self.ctrl = None
         self._cache_key = None
         self._cache = {k: 0.0 for k in core.OUTPUT_NAMES}
         self._stepped = False
+        # what the cache holds: "sample" (the last doStep's instant), "fresh" (this instant's
+        # inputs) or "ahead" (this instant before its inputs came); and what the last u
+        # handed out was (the torque the host applies, as far as the controller can see)
+        self._cache_kind = "sample"
+        self._u_kind = None
 
     def _tracked(self, name, start, description):
         """A parameter whose explicit setting is recorded (so that the preset fills the rest)."""
@@ -129,6 +135,8 @@ class ControllerSlave(fmi.CdvSlave):
         self.ctrl.reset(self.time, self._x())
         self._cache_key = None
         self._stepped = False
+        self._cache_kind = "sample"
+        self._u_kind = None
 
     _get_x = operator.attrgetter(*(n for n, _ in STATE_DOC))
 
@@ -145,12 +153,16 @@ class ControllerSlave(fmi.CdvSlave):
     def _compute(self, sample: bool = False) -> dict:
         """The outputs; `sample` (doStep) evaluates at self.time with the inputs held now."""
         if self._stepped and not self.inputs_fresh and not sample:
-            # Sample and hold: after doStep, until the master sets the inputs of the new
-            # communication point, the outputs are those of the last sampling instant. A
-            # Gauss-Seidel master sets the inputs first and reads u(t_k, x_k) without delay; a
-            # Jacobi master (libcosim) reads first and gets u(t_k-1, x_k-1), a clean one-step
-            # delay, instead of u evaluated at t_k with the stale inputs of t_k-1 (a mixture of
-            # two instants that the loop does not survive).
+            # Read ahead of the measurement: after doStep, until the master sets the inputs of
+            # the new communication point. A Gauss-Seidel master sets the inputs first and
+            # reads u(t_k, x_k) without delay; a Jacobi master (libcosim) reads first. Then
+            # the outputs are those of t_k at the estimator's prediction of x_k from t_k-1
+            # with the torque applied (a one-step predictor: the loop keeps the hold's delay
+            # only); without an estimator those of the last sampling instant, a clean
+            # one-step delay (u at t_k with the stale inputs of t_k-1 would mix two instants,
+            # which the loop does not survive). Lever read_ahead (D16).
+            if self._cache_kind != "ahead" and self.ctrl.can_read_ahead():
+                self._ahead()
             return self._cache
         x, ref, tau = self._inputs_now()
         key = (self.time, x, ref, tau)
@@ -161,7 +173,22 @@ class ControllerSlave(fmi.CdvSlave):
             out = self.ctrl.output(self.time, x, ref, tau)
             self._cache = out
             self._cache_key = key
+            self._cache_kind = "fresh"
         return self._cache
+
+    def _ahead(self) -> dict:
+        """The outputs of this instant before its measurement (Controller.output, measured =
+        False): a function of the state that doStep left, so redone bit for bit."""
+        _, ref, tau = self._inputs_now()
+        self._cache = self.ctrl.output(self.time, self._x(), ref, tau, measured=False)
+        self._cache_key = None
+        self._cache_kind = "ahead"
+        return self._cache
+
+    def _cached(self, name: str) -> float:
+        if name == "u":
+            self._u_kind = self._cache_kind
+        return self._cache[name]
 
     def _value(self, name: str) -> float:
         if self.ctrl is None:
@@ -169,6 +196,8 @@ class ControllerSlave(fmi.CdvSlave):
         try:
             value = self._compute()[name]
             self.dirty = False
+            if name == "u":
+                self._u_kind = self._cache_kind
             return value
         except Exception as err:  # keep the last good value; the next doStep fails with it
             self.log(f"{self.instance_name}: output {name} at t = {self.time:.9g} s not "
@@ -194,19 +223,34 @@ class ControllerSlave(fmi.CdvSlave):
         if self.dirty:
             first = float(self._value(names[0]))
             if self.dirty:
-                return [first] + [float(self._value(n) if self.dirty else self._cache[n])
-                                  for n in names[1:]]
+                out = [first] + [float(self._value(n) if self.dirty else self._cache[n])
+                                 for n in names[1:]]
+            else:
+                c = self._cache
+                out = [first] + [float(c[n]) for n in names[1:]]
+        else:
             c = self._cache
-            return [first] + [float(c[n]) for n in names[1:]]
-        c = self._cache
-        return [float(c[n]) for n in names]
+            out = [float(c[n]) for n in names]
+        if "u" in names:   # which evaluation the host's torque came from (see step)
+            self._u_kind = self._cache_kind
+        return out
 
     def step(self, t: float, dt: float) -> None:
-        self._compute(sample=True)
-        self.ctrl.advance(t, dt)
+        if self._u_kind == "ahead":
+            # the host applies the u it read ahead of the measurement: the controller steps
+            # from that evaluation (again if another was made since) and the measurement that
+            # came after it corrects the estimator only
+            if self._cache_kind != "ahead":
+                self._ahead()
+            self.ctrl.advance(t, dt, measurement=self._x())
+        else:
+            self._compute(sample=True)
+            self.ctrl.advance(t, dt)
         note = self.ctrl.sample_note
         if note is not None:   # D13: the gains were made for a longer step (said once)
             self.ctrl.sample_note = None
             self.log(f"{self.instance_name}: at t = {t:.9g} s, {note}", Fmi2Status.ok)
         self._stepped = True
         self._cache_key = None
+        self._cache_kind = "sample"
+        self._u_kind = None

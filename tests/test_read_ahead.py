@@ -1,0 +1,74 @@
+"""The controller read ahead of its measurement (a Jacobi host: libcosim's fixed-step algorithm
+reads every output after doStep, before it sets the inputs): the outputs of t_k at the
+estimator's one-step prediction, the torque booked as the one the host read, and the
+measurement that arrives after it correcting the estimator only (fmus/controller/README.md).
+A host that reads early and then sets the inputs and reads again gets the Gauss-Seidel run
+bit for bit."""
+from __future__ import annotations
+
+import hashlib
+import struct
+
+import pytest
+
+from cdvsim.master import run_cmd
+from cdvsim.master.scenario import find_scenario
+from cdvsim.master.slaves import InProcessSlave
+
+
+def _run(scenario, controller, step_size=None, stop_time=None):
+    prep = run_cmd.prepare(scenario, controller, None, [], step_size=step_size,
+                           stop_time=stop_time)
+    res = run_cmd.execute(prep, mode="monolithic")
+    return prep, res
+
+
+def _digest(res) -> str:
+    h = hashlib.sha256()
+    for t, row in zip(res.times, res.rows):
+        h.update(struct.pack(f"{len(row) + 1}d", t, *row))
+    return h.hexdigest()
+
+
+@pytest.mark.parametrize("controller", ["IBTSMC", "IBC"])
+def test_a_read_before_the_inputs_changes_nothing_under_gauss_seidel(monkeypatch, controller):
+    """A Gauss-Seidel host that also reads every controller output right after each doStep
+    (a recorder of the stepped instant): the controller evaluates ahead there, then the host
+    sets the inputs and reads u again. Behind the row-2 noise the jump observer switches from
+    0.017 s on (Case 1 noise; measured), so 1 s covers the switches that output() must not
+    carry from one evaluation of an instant to the next."""
+    _, plain = _run("case1_sensors", controller, stop_time=1.0)
+    orig = InProcessSlave.do_step
+
+    def do_step(self, t, h):
+        orig(self, t, h)
+        if self.instance == "controller":
+            self.slave.get_real([v.vr for v in self.variables.values()
+                                 if v.causality == "output"])
+    monkeypatch.setattr(InProcessSlave, "do_step", do_step)
+    _, early = _run("case1_sensors", controller, stop_time=1.0)
+    assert plain.status == early.status == "ok"
+    assert _digest(early) == _digest(plain)
+
+
+def _jacobi(tmp_path, case):
+    text = find_scenario(case).read_text()
+    out = text.replace('algorithm = "gauss-seidel"', 'algorithm = "jacobi"')
+    assert out != text
+    path = tmp_path / f"{case}_jacobi.toml"
+    path.write_text(out)
+    return path
+
+
+#: the TRUE error max |x1 - x1d| over [10, 20] s, m, of the default controller in Case 2 under
+#: a Jacobi host (measured 1.22 and 2.02 cm; with the outputs held at the last sample instead
+#: of read ahead both diverged; Gauss-Seidel at the same steps 0.86 and 1.41 cm)
+JACOBI_CASE2 = {0.005: 0.015, 0.01: 0.025}
+
+
+@pytest.mark.parametrize("h", sorted(JACOBI_CASE2))
+def test_case2_under_a_jacobi_host_at_long_steps_tracks(tmp_path, h):
+    prep, res = _run(_jacobi(tmp_path, "case2"), "IBTSMC", step_size=h)
+    m = run_cmd.summary(prep, res, "monolithic")
+    assert res.status == "ok"
+    assert m["errors"]["x1_true"]["max_abs"] <= JACOBI_CASE2[h]
