@@ -60,15 +60,17 @@ def _jacobi(tmp_path, case):
     return path
 
 
-#: the TRUE error max |x1 - x1d| over [10, 20] s, m, of the default controller in Case 2 under
-#: a Jacobi host (measured 1.22 and 2.02 cm; with the outputs held at the last sample instead
-#: of read ahead both diverged; Gauss-Seidel at the same steps 0.86 and 1.41 cm)
-JACOBI_CASE2 = {0.005: 0.015, 0.01: 0.025}
+#: (scenario, communication step s): bound on the TRUE error max |x1 - x1d| over the window,
+#: m, of the default controller under a Jacobi host (measured 1.22 and 2.02 cm in Case 2 and
+#: 0.13 cm through the winch in Case 1; with the outputs held at the last sample instead of
+#: read ahead each of them diverged; Gauss-Seidel at 5 and 10 ms gives 0.86 and 1.41 cm in
+#: Case 2 and 0.0477 cm in the winch's Case 1)
+JACOBI = {("case2", 0.005): 0.015, ("case2", 0.01): 0.025, ("case1_hydraulic", 0.01): 0.003}
 
 
-@pytest.mark.parametrize("h", sorted(JACOBI_CASE2))
-def test_case2_under_a_jacobi_host_at_long_steps_tracks(tmp_path, h):
-    prep, res = _run(_jacobi(tmp_path, "case2"), "IBTSMC", step_size=h)
+@pytest.mark.parametrize("case,h", sorted(JACOBI))
+def test_a_jacobi_host_at_long_steps_is_tracked(tmp_path, case, h):
+    prep, res = _run(_jacobi(tmp_path, case), "IBTSMC", step_size=h)
     m = run_cmd.summary(prep, res, "monolithic")
     assert res.status == "ok"
-    assert m["errors"]["x1_true"]["max_abs"] <= JACOBI_CASE2[h]
+    assert m["errors"]["x1_true"]["max_abs"] <= JACOBI[(case, h)]

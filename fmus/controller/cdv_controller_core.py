@@ -837,7 +837,8 @@ class Controller:
                     raise ValueError(f"input {name} = {v} is not finite at t = {t:.9g} s")
         x = list(map(float, x))
         self._last_call = (t, x, ref, tau_s, measured)
-        key = (t, x, ref, measured)
+        # (read ahead, the state is the prediction's: the inputs x do not enter)
+        key = (t, x, ref) if measured else (t, None, ref)
         again = self._again
         if again is not None and again[0] == key:
             # the same instant and inputs, another measured torque (a master that sets tau_s

@@ -67,7 +67,7 @@ class ControllerSlave(fmi.CdvSlave):
     #: FMU state (cdv_fmi_base): the whole Controller object (captured generically), the
     #: outputs' cache and what it holds, and the record of explicitly set gains
     FMU_STATE = ("_explicit", "ctrl", "_cache_key", "_cache", "_stepped", "_cache_kind",
-                 "_u_kind")
+                 "_u_kind", "_ahead_in")
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
@@ -104,6 +104,7 @@ class ControllerSlave(fmi.CdvSlave):
         # handed out was (the torque the host applies, as far as the controller can see)
         self._cache_kind = "sample"
         self._u_kind = None
+        self._ahead_in = None   # the inputs x, ref held at the last read ahead
 
     def _tracked(self, name, start, description):
         """A parameter whose explicit setting is recorded (so that the preset fills the rest)."""
@@ -176,11 +177,17 @@ class ControllerSlave(fmi.CdvSlave):
             self._cache_kind = "fresh"
         return self._cache
 
-    def _ahead(self) -> dict:
+    def _ahead(self, again: bool = False) -> dict:
         """The outputs of this instant before its measurement (Controller.output, measured =
-        False): a function of the state that doStep left, so redone bit for bit."""
-        _, ref, tau = self._inputs_now()
-        self._cache = self.ctrl.output(self.time, self._x(), ref, tau, measured=False)
+        False): a function of the state that doStep left and of the inputs held then, so
+        `again` (with those inputs and the torque tau_s measured now) redoes it bit for bit
+        (its torque terms with the new torque)."""
+        x, ref, tau = self._inputs_now()
+        if again:
+            x, ref = self._ahead_in
+        else:
+            self._ahead_in = (x, ref)
+        self._cache = self.ctrl.output(self.time, list(x), ref, tau, measured=False)
         self._cache_key = None
         self._cache_kind = "ahead"
         return self._cache
@@ -238,10 +245,11 @@ class ControllerSlave(fmi.CdvSlave):
     def step(self, t: float, dt: float) -> None:
         if self._u_kind == "ahead":
             # the host applies the u it read ahead of the measurement: the controller steps
-            # from that evaluation (again if another was made since) and the measurement that
-            # came after it corrects the estimator only
-            if self._cache_kind != "ahead":
-                self._ahead()
+            # from that evaluation (again if another was made since), with the torque measured
+            # now when tau_s is used (only the torque terms are redone: u does not depend on
+            # it), and the measurement that came after it corrects the estimator only
+            if self._cache_kind != "ahead" or self.use_tau_s:
+                self._ahead(again=True)
             self.ctrl.advance(t, dt, measurement=self._x())
         else:
             self._compute(sample=True)
