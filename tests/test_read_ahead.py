@@ -74,3 +74,37 @@ def test_a_jacobi_host_at_long_steps_is_tracked(tmp_path, case, h):
     m = run_cmd.summary(prep, res, "monolithic")
     assert res.status == "ok"
     assert m["errors"]["x1_true"]["max_abs"] <= JACOBI[(case, h)]
+
+
+@pytest.fixture(scope="module")
+def host_orders(pytestconfig):
+    """docs/tools/host_orders.py (the hand-written hosts of docs/robustness.md's "Host
+    orders")."""
+    import importlib.util
+    import sys
+    tools = pytestconfig.rootpath / "docs" / "tools"
+    sys.path.insert(0, str(tools))
+    try:
+        spec = importlib.util.spec_from_file_location("host_orders", tools / "host_orders.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+    finally:
+        sys.path.remove(str(tools))
+    return mod
+
+
+def test_the_hand_written_hosts_are_the_masters(host_orders, monkeypatch, tmp_path):
+    """The tool's Gauss-Seidel and Jacobi hosts give the master's runs bit for bit (x1 over 1 s
+    of Case 2 at 5 ms), and a host that steps the controller first, with the outputs held
+    (read_ahead = false), is Gauss-Seidel: the u read after doStep is u(t_k, x_k)."""
+    monkeypatch.setattr(host_orders, "T_END", 1.0)
+    h = 0.005
+    for order, path in (("gauss-seidel", "case2"), ("jacobi", _jacobi(tmp_path, "case2"))):
+        x1 = host_orders.run("case2", "IBTSMC", h, order)
+        _, res = _run(path, "IBTSMC", step_size=h, stop_time=1.0)
+        assert x1 == [r[res.columns.index("plant.x1")] for r in res.rows], order
+    gs = host_orders.run("case2", "IBTSMC", h, "gauss-seidel")
+    held = host_orders.run("case2", "IBTSMC", h, "step-first", ["controller.read_ahead=false"])
+    assert held == gs
+    assert host_orders.run("case2", "IBTSMC", h, "step-first") != gs
+
