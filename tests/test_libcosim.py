@@ -122,15 +122,15 @@ def test_libcosim_runs_each_case_and_controller(exported, closed_loop, case, ctr
         assert np.max(np.abs(lib[key][:n] - jac[key][:n])) <= 1e-8 * max(1.0, np.max(np.abs(jac[key][:n]))), key
     # against the project's default (Gauss-Seidel, no delay): the one-step delay of u is a
     # small, bounded perturbation
-    # (measured 0.23 mm at most, Case 2 with I-BC; 0.31 mm before D14, 2.8 mm before the radius
-    # scale's joint filter)
+    # (measured 0.42 mm at most in x1 and 0.28 mm in max |z1|, Case 2 with I-BTSMC and I-BC,
+    # with D16; 0.23 mm held, 0.31 mm before D14, 2.8 mm before the radius scale's joint filter)
     assert np.max(np.abs(x_lib - x_gs)) <= 5e-3
     w = np.arange(n) * 1e-3 >= t_end / 2
     z_lib = np.max(np.abs(lib[("controller", "z1")][:n][w]))
     z_gs = np.max(np.abs(gs[("controller", "z1")][:n][w]))
     assert abs(z_lib - z_gs) <= 1e-3
     if (case, ctrl) == FULL:  # the whole window [10, 20] s was compared (measured: the
-        assert w.sum() >= 10000   # one-step delay costs 0.15 mm, 0.827 cm against 0.812 cm)
+        assert w.sum() >= 10000   # Jacobi host costs 0.23 mm, 0.835 cm against 0.812 cm)
 
 
 @pytest.mark.parametrize("case,ctrl", CASES)
