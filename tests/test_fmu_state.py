@@ -113,7 +113,8 @@ def test_closed_loop(fmu_dir, kind):
         p_out = plant.record()
         plant.f.slave.doStep(t, H)
         ctrl.f.slave.doStep(t, H)
-        # after doStep the controller holds its outputs (sample and hold): part of the state
+        # after doStep, before the inputs: the outputs read ahead (D16), and which evaluation
+        # the last u came from: part of the state
         return out + p_out + ctrl.record()
     _check_rollback(fmus, step)
 
