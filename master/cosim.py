@@ -214,10 +214,9 @@ class Master:
         # of an input they depend on (under jacobi the first get: everything is read before
         # anything is set, as libcosim's observers read), or are read at the end
         for o in recorded_only:
-            last_set = max((j for j, (k, i, refs) in enumerate(plan)
-                            if k == "set" and i == o[0] and set(refs) & set(deps[o])), default=-1)
-            if self.algorithm == "jacobi":
-                last_set = -1
+            last_set = -1 if self.algorithm == "jacobi" else max(
+                (j for j, (k, i, refs) in enumerate(plan)
+                 if k == "set" and i == o[0] and set(refs) & set(deps[o])), default=-1)
             target = next((j for j, (k, i, _) in enumerate(plan)
                            if k == "get" and i == o[0] and j > last_set), None)
             if target is None:

@@ -12,7 +12,6 @@ import struct
 import pytest
 
 from cdvsim.master import run_cmd
-from cdvsim.master.scenario import find_scenario
 from cdvsim.master.slaves import InProcessSlave
 
 
@@ -52,12 +51,24 @@ def test_a_read_before_the_inputs_changes_nothing_under_gauss_seidel(monkeypatch
 
 
 def _jacobi(tmp_path, case):
-    text = find_scenario(case).read_text()
-    out = text.replace('algorithm = "gauss-seidel"', 'algorithm = "jacobi"')
-    assert out != text
-    path = tmp_path / f"{case}_jacobi.toml"
-    path.write_text(out)
-    return path
+    """The bundled scenario under a Jacobi host (docs/tools/jacobi_grid.py's copy)."""
+    return _tool("jacobi_grid").jacobi_copy(case, tmp_path)
+
+
+def _tool(name: str):
+    """The module docs/tools/<name>.py (its folder on sys.path while it loads)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+    tools = Path(__file__).resolve().parent.parent / "docs" / "tools"
+    sys.path.insert(0, str(tools))
+    try:
+        spec = importlib.util.spec_from_file_location(name, tools / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+    finally:
+        sys.path.remove(str(tools))
+    return mod
 
 
 #: (scenario, communication step s): bound on the TRUE error max |x1 - x1d| over the window,
@@ -77,20 +88,10 @@ def test_a_jacobi_host_at_long_steps_is_tracked(tmp_path, case, h):
 
 
 @pytest.fixture(scope="module")
-def host_orders(pytestconfig):
+def host_orders():
     """docs/tools/host_orders.py (the hand-written hosts of docs/robustness.md's "Host
     orders")."""
-    import importlib.util
-    import sys
-    tools = pytestconfig.rootpath / "docs" / "tools"
-    sys.path.insert(0, str(tools))
-    try:
-        spec = importlib.util.spec_from_file_location("host_orders", tools / "host_orders.py")
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
-    finally:
-        sys.path.remove(str(tools))
-    return mod
+    return _tool("host_orders")
 
 
 def test_the_hand_written_hosts_are_the_masters(host_orders, monkeypatch, tmp_path):

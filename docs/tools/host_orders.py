@@ -25,10 +25,9 @@ import argparse
 import math
 
 from grid import cm, print_table, run_all
+from steady_breakdown import pair
 
 from cdvsim.fmus.controller.cdv_reference import reference
-from cdvsim.master import run_cmd
-from cdvsim.master.slaves import InProcessSlave
 
 ORDERS = ("gauss-seidel", "jacobi", "step-first")
 CONTROLLERS = ("IBTSMC", "ABTSMC", "IBC")
@@ -36,27 +35,9 @@ STEPS = (0.001, 0.005, 0.01)
 T_END, WINDOW = 20.0, 10.0
 
 
-def pair(case: str, controller: str, h: float, sets):
-    """(plant slave, controller slave, plant x vrs, controller x vrs, u vr, tau vr), initialised."""
-    prep = run_cmd.prepare(case, controller, None, list(sets), step_size=h)
-    sl = {k: InProcessSlave(prep.scenario.components[k].fmu, k) for k in ("plant", "controller")}
-    for k, s in sl.items():
-        s.setup_experiment(0.0, T_END)
-        if prep.bound.start_values.get(k):
-            s.set_start_values(prep.bound.start_values[k])
-    for s in sl.values():
-        s.enter_initialization_mode()
-    for s in sl.values():
-        s.exit_initialization_mode()
-    pv = [sl["plant"].variables[f"x{i}"].vr for i in range(1, 7)]
-    cv = [sl["controller"].variables[f"x{i}"].vr for i in range(1, 7)]
-    return (sl["plant"].slave, sl["controller"].slave, pv, cv,
-            [sl["controller"].variables["u"].vr], [sl["plant"].variables["tau"].vr])
-
-
 def run(case: str, controller: str, h: float, order: str, sets=()) -> list:
     """The plant's x1 at t_0 .. t_N under the host order."""
-    P, C, pv, cv, uv, tv = pair(case, controller, h, sets)
+    P, C, pv, cv, uv, tv = pair(case, controller, T_END, sets, step_size=h)
     n = int(round(T_END / h))
     x1 = [P.get_real(pv)[0]]
     if order == "step-first":

@@ -60,10 +60,11 @@ def _timed(acc: dict, label: str, fn):
     return wrapper
 
 
-def steady_pair(controller: str, warmup: int, h: float = 1e-3, stop_time: float = 60.0):
-    """(plant slave, controller slave, run) with run(n) taking n more steps of the plain
-    loop's order, after `warmup` steps."""
-    prep = run_cmd.prepare("case1", controller)
+def pair(scenario: str, controller: str, stop_time: float, sets=(), step_size=None):
+    """The scenario's plant and controller slaves, initialised with its start values, and
+    their value references: (plant, controller, plant x1..x6, controller x1..x6, [u],
+    [plant tau]) (also docs/tools/host_orders.py's hosts)."""
+    prep = run_cmd.prepare(scenario, controller, None, list(sets), step_size=step_size)
     sl = {k: InProcessSlave(prep.scenario.components[k].fmu, k) for k in ("plant", "controller")}
     for k, s in sl.items():
         s.setup_experiment(0.0, stop_time)
@@ -73,10 +74,16 @@ def steady_pair(controller: str, warmup: int, h: float = 1e-3, stop_time: float 
         s.enter_initialization_mode()
     for s in sl.values():
         s.exit_initialization_mode()
-    P, C = sl["plant"].slave, sl["controller"].slave
     pv = [sl["plant"].variables[f"x{i}"].vr for i in range(1, 7)]
     cv = [sl["controller"].variables[f"x{i}"].vr for i in range(1, 7)]
-    uv, tv = [sl["controller"].variables["u"].vr], [sl["plant"].variables["tau"].vr]
+    return (sl["plant"].slave, sl["controller"].slave, pv, cv,
+            [sl["controller"].variables["u"].vr], [sl["plant"].variables["tau"].vr])
+
+
+def steady_pair(controller: str, warmup: int, h: float = 1e-3, stop_time: float = 60.0):
+    """(plant slave, controller slave, run) with run(n) taking n more steps of the plain
+    loop's order, after `warmup` steps."""
+    P, C, pv, cv, uv, tv = pair("case1", controller, stop_time)
     k = 0
 
     def run(n):

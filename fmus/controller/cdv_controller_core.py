@@ -831,10 +831,7 @@ class Controller:
                 raise ValueError("trajectory_case = 0 needs an external reference")
             ref = reference(t, self.case)
         if not math.isfinite(sum(x) + sum(ref) + (0.0 if tau_s is None else tau_s)):
-            for name, v in zip(("x1", "x2", "x3", "x4", "x5", "x6", "x1d", "x1d_dot", "x1d_ddot",
-                                "tau_s"), (*x, *ref, 0.0 if tau_s is None else tau_s)):
-                if not math.isfinite(v):
-                    raise ValueError(f"input {name} = {v} is not finite at t = {t:.9g} s")
+            _raise_non_finite(t, (*x, *ref, 0.0 if tau_s is None else tau_s))
         x = list(map(float, x))
         self._last_call = (t, x, ref, tau_s, measured)
         # (read ahead, the state is the prediction's: the inputs x do not enter)
@@ -847,15 +844,10 @@ class Controller:
             return self._outputs(self.core.retorque(tau_s), again[1], again[2], t)
         if self._ref_rates and not self._ref_given:
             ref = self._reference_rates(ref)
-        y_raw = x
-        if self._radius:           # the angles as the nominal radius sees the cables
-            r = self.rho
-            x = [x[0], x[1], r * x[2], r * x[3], r * x[4], r * x[5]]
         unc = wts = None
         if self.est is not None:   # the chain sees the estimate, not the raw measurement
             if measured:
-                self._y = y_raw        # the noise monitor's input: the measurement itself
-                self._est_post = self.est.correct(x, y_raw)
+                self._correct(x)
             else:                      # read ahead of the measurement: the prior
                 e = self.est
                 self._est_post = (list(e.x), list(e.d), list(e.dd))
@@ -901,20 +893,15 @@ class Controller:
         prediction to evaluate at (the estimator, once it has predicted)."""
         return self._read_ahead and self.est.started
 
-    def _measure(self, t: float, x: Sequence[float]) -> None:
-        """The measurement of t when the outputs of t were read before it arrived
-        (output(..., measured=False)): it corrects the estimator only, for its prediction to
-        the next instant; the chain keeps the evaluation whose torque the host applied."""
-        if not math.isfinite(sum(x)):
-            for name, v in zip(("x1", "x2", "x3", "x4", "x5", "x6"), x):
-                if not math.isfinite(v):
-                    raise ValueError(f"input {name} = {v} is not finite at t = {t:.9g} s")
-        y_raw = list(map(float, x))
+    def _correct(self, y_raw: list) -> None:
+        """The estimator's posterior for the measured x1..x6 y_raw, kept for advance() (the
+        angles as the nominal radius sees the cables, est_radius); y_raw is the noise
+        monitor's input, the measurement itself."""
+        self._y = y_raw
         x = y_raw
         if self._radius:
             r = self.rho
             x = [x[0], x[1], r * x[2], r * x[3], r * x[4], r * x[5]]
-        self._y = y_raw
         self._est_post = self.est.correct(x, y_raw)
 
     def _outputs(self, res, x, ref_d, t) -> dict:
@@ -1112,8 +1099,10 @@ class Controller:
             raise RuntimeError("advance() before output()")
         if self._sample_rule and dt > self.h_design:
             self._resample(dt)
-        if measurement is not None:
-            self._measure(t, measurement)
+        if measurement is not None:   # (the outputs of t were read ahead of it: D16)
+            if not math.isfinite(sum(measurement)):
+                _raise_non_finite(t, measurement)
+            self._correct(list(map(float, measurement)))
         self._again = None
         self._ref_prev = self._ref_out
         self._shaped_last = self._shaped_out
@@ -1137,6 +1126,15 @@ class Controller:
             self.mon["phi4"] += self._mon_gain[1] * rate
             if not math.isfinite(self.mon["phi4"]):
                 raise FloatingPointError(f"controller state phi4 turned non-finite at t = {t + dt:.9g} s")
+
+
+def _raise_non_finite(t: float, values) -> None:
+    """ValueError naming the first input of (x1..x6, x1d, x1d_dot, x1d_ddot, tau_s) in values
+    that is not finite."""
+    for name, v in zip(("x1", "x2", "x3", "x4", "x5", "x6", "x1d", "x1d_dot", "x1d_ddot",
+                        "tau_s"), values):
+        if not math.isfinite(v):
+            raise ValueError(f"input {name} = {v} is not finite at t = {t:.9g} s")
 
 
 def make_controller(kind: str, preset: str = "tuned", trajectory_case: int = 1,
