@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import csv
 import os
+import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -24,10 +24,22 @@ def short_scenario(folder: Path, stop_time: float = 0.1) -> Path:
     return p
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def scheduler(log: Path, *extra: str, port: int = 0, timeout: float = 90
+              ) -> tuple[subprocess.Popen, str]:
+    """`dask scheduler` on loopback, started and listening; returns it and its address.
+
+    Port 0 lets the scheduler bind a free port itself: a port picked by the test and bound
+    later can be taken in between by another process of the suite, and a worker that connects
+    there waits in silence (the CI failure of stop 26)."""
+    proc = dask(["scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard",
+                 *extra], log)
+    found = wait_for(lambda: re.search(r"Scheduler at:\s+(\S+)", log.read_text()), timeout,
+                     "the scheduler to listen", proc, log)
+    return proc, found.group(1)
+
+
+def port_of(address: str) -> int:
+    return int(address.rsplit(":", 1)[1])
 
 
 def cli(args: list[str], log: Path, env: dict | None = None) -> subprocess.Popen:

@@ -11,8 +11,8 @@ import subprocess
 import pytest
 
 from cdvsim.master import cli, resumable, sweep, sweep_runner
-from sweep_helpers import (cli as run_cli, dask, free_port, rows, short_scenario, stop, wait_for,
-                           wait_rows)
+from sweep_helpers import (cli as run_cli, dask, port_of, rows, scheduler, short_scenario, stop,
+                           wait_for, wait_rows)
 
 ARGS = ["--samples", "16", "--seed", "4", "--controller", "IBC", "--workers", "1",
         "--in-flight", "2", "--no-plots"]
@@ -225,14 +225,11 @@ def test_a_killed_worker_and_a_restarted_scheduler_lose_nothing(scen, reference,
     """SIGKILL one of two workers mid-sweep (Dask reruns its tasks), then SIGKILL the scheduler
     and start a new one on the same port with a new worker: the client reconnects, sends its
     runner and the pending tasks again, and the summary is the uninterrupted one."""
-    port = free_port()
-    addr = f"tcp://127.0.0.1:{port}"
     procs = []
     out, log = tmp_path / "out", tmp_path / "sweep.log"
     partial = out / "summary.partial.csv"
-    try:   # started together: the sweep waits for a worker
-        s1 = dask(["scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
-                  tmp_path / "s1.log")
+    try:   # worker and sweep started together: the sweep waits for a worker
+        s1, addr = scheduler(tmp_path / "s1.log")
         procs.append(s1)
         w1 = dask(["worker", addr, "--nthreads", "1", "--nworkers", "2", "--no-dashboard"],
                   tmp_path / "w1.log")
@@ -250,8 +247,7 @@ def test_a_killed_worker_and_a_restarted_scheduler_lose_nothing(scen, reference,
         assert n < 16, "the sweep ended before the scheduler could be restarted"
         s1.kill()
         s1.wait()
-        s2 = dask(["scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
-                  tmp_path / "s2.log")
+        s2, _ = scheduler(tmp_path / "s2.log", port=port_of(addr))
         procs.append(s2)
         w2 = dask(["worker", addr, "--nthreads", "1", "--no-dashboard"], tmp_path / "w2.log")
         procs.append(w2)
@@ -290,16 +286,14 @@ def test_tls_scheduler_accepts_its_clients_only(scen, reference, tmp_path, capsy
     import dask as dask_config
 
     c = _certificates(tmp_path)
-    port = free_port()
-    addr = f"tls://127.0.0.1:{port}"
 
     def tls(who, ca="ca"):
         return ["--tls-ca-file", str(c / f"{ca}.pem"), "--tls-cert", str(c / f"{who}.pem"),
                 "--tls-key", str(c / f"{who}.key")]
     procs = []
     try:
-        procs.append(dask(["scheduler", "--host", "127.0.0.1", "--port", str(port), "--protocol",
-                           "tls", "--no-dashboard", *tls("scheduler")], tmp_path / "s.log"))
+        s, addr = scheduler(tmp_path / "s.log", "--protocol", "tls", *tls("scheduler"))
+        procs.append(s)
         procs.append(dask(["worker", addr, "--nthreads", "1", "--no-dashboard", *tls("worker")],
                           tmp_path / "w.log"))
         out = tmp_path / "out"
