@@ -138,8 +138,9 @@ def breakdown(controller: str = "IBTSMC", warmup: int = 3000, steps: int = 6000,
         run(1)
     finally:
         cc._compiled[key] = fn
-    funcs = {"compiled chain": (fn, captured["chain"]),
-             "compiled observer model": (cc._est_fn[cc.fast], [*P.x, *cc.S])}
+    funcs = {"compiled chain": (fn, captured["chain"])}
+    if cc.fast in cc._est_fn:   # (only with the uncertainty input: A-BTSMC has none)
+        funcs["compiled observer model"] = (cc._est_fn[cc.fast], [*P.x, *cc.S])
     if e is not None:
         funcs["compiled prediction"] = (e._predict, (*e.x, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
                                                      0.0, 0.5 * h, h, h))
