@@ -201,6 +201,9 @@ def restore(current, data):
             del d[k]
         for k, v in attrs.items():
             d[k] = restore(d.get(k, _MISSING), v)
+        after = getattr(obj, "after_restore", None)
+        if after is not None:   # what the object derives from its restored data (code)
+            after()
         return obj
     if type(current) is dict:
         for k in [k for k, v in current.items() if k not in data and not _is_code(v)]:

@@ -234,15 +234,91 @@ def test_limit_rule_scales_the_integral_gain_for_a_weaker_winch():
     w = cc.limit_scaled(dict(v, tau_m=300.0))
     assert w["lambda"] == v["lambda"] * 0.36 and w["tau"] == v["tau"]
     assert cc.limit_scaled(dict(v, tau_m=300.0, limit_rule=False))["lambda"] == v["lambda"]
+    # behind a told actuator the cascade rule has slowed lambda already: unchanged (through
+    # the hydraulic winch the factor cost 0.8-3.1 cm, docs/robustness.md)
+    assert cc.limit_scaled(dict(v, tau_m=300.0, act_bw=24.8))["lambda"] == v["lambda"]
 
 
-def test_a_300_nm_winch_told_tracks_case_2_past_the_switch():
-    """At 300 N.m, told (tau_m = 300), the tuned I-BTSMC's integral wound up at Case 2's 15 s
-    switch and diverged (1.30 m over [15, 15.5] s, 18.6 m by 16 s, measured with
-    limit_rule=false); with D15 it stays within 2 cm over [15, 16] s (measured 1.29 cm; 1.29 cm
-    over [10, 20] s)."""
+H = 1e-3
+
+
+def _limit_loop(torque, steps=60, **overrides):
+    """The tuned I-BTSMC on Case 1's plant with a 150 N.m limit (not told: tau_m = 500),
+    Gauss-Seidel (the delivered torque of t_k is the command of t_k-1, as the plant's tau_s
+    reaches the controller); torque(k, u) gives the tau_s input of step k from the last
+    command. Returns the controller."""
+    p = pm.PlantParams(tau_max=150.0)
+    c = cc.make_controller("IBTSMC", "tuned", 1, **overrides)
+    x = [0.0] * 6
+    c.reset(0.0, x)
+    u_prev = 0.0
+    for k in range(steps):
+        t = k * H
+        u = c.output(t, x)["u"]
+        c.advance(t, H, torque=torque(k, u_prev))
+        x = pm.advance(t, x, u, H, p, 1)
+        u_prev = u
+    return c
+
+
+def test_limit_id_finds_a_weaker_winch_from_the_delivered_torque():
+    """D17: the delivered torque resting at 150 N.m while the command goes beyond it (the
+    initial transient, from 4 ms on) is the winch's limit: the gains are remade as D15 makes
+    them for a told 150 N.m (lambda 30 -> 30 * 0.3^2 = 2.7 1/s), once, and said."""
+    clip = lambda k, u: max(-150.0, min(150.0, u))     # the plant's sat at 150 N.m
+    c = _limit_loop(clip)
+    assert c.tau_lim == 150.0
+    assert c._chain_gains["lambda"] == pytest.approx(30.0 * 0.09, rel=1e-12)
+    assert c._chain_gains["tau_m"] == 150.0
+    # the same chain as a controller told 150 N.m, and D15's gains everywhere else
+    told = cc.make_controller("IBTSMC", "tuned", 1, tau_m=150.0)
+    assert c._chain_gains == told._chain_gains
+    # reset: a new run starts from the told limit again
+    c.reset(0.0, [0.0] * 6)
+    assert c.tau_lim is None and c._chain_gains["lambda"] == 30.0
+
+
+@pytest.mark.parametrize("what,torque", [
+    ("unconnected", lambda k, u: 0.0),
+    ("the told limit", lambda k, u: max(-500.0, min(500.0, u))),
+    ("noisy", lambda k, u: max(-150.0, min(150.0, u)) + 1e-3 * math.sin(7.0 * k)),
+    ("lagging", None),
+])
+def test_limit_id_leaves_other_torques_alone(what, torque):
+    """No limit where none shows as a plateau below tau_m: tau_s unconnected (0), the told
+    500 N.m itself, a torque measurement with 1 mN.m of noise on the 150 N.m clip, a
+    first-order actuator (10 ms) closing on the command; and with the lever off."""
+    if torque is None:
+        state = [0.0]
+
+        def torque(k, u):
+            state[0] += (u - state[0]) * (1.0 - math.exp(-H / 0.01))
+            return state[0]
+    c = _limit_loop(torque)
+    assert c.tau_lim is None and c._chain_gains["lambda"] == 30.0
+    off = _limit_loop(lambda k, u: max(-150.0, min(150.0, u)), limit_id=False)
+    assert off.tau_lim is None
+
+
+def test_limit_id_raises_a_limit_the_winch_exceeds():
+    """A limit found is at least the largest torque delivered: a winch that later delivers
+    more than it (by over 5 %) remakes the gains for that."""
+    clip = lambda k, u: max(-150.0, min(150.0, u))
+    more = lambda k, u: clip(k, u) if k < 40 else 200.0
+    c = _limit_loop(more, steps=41)
+    assert c.tau_lim == 200.0
+    assert c._chain_gains["lambda"] == pytest.approx(30.0 * 0.16, rel=1e-12)
+
+
+def test_a_300_nm_winch_not_told_tracks_case_2_past_the_switch():
+    """At 300 N.m, NOT told (tau_m = 500): with limit_id off the tuned I-BTSMC diverged (62 m
+    over [10, 20] s); D17 finds the limit from the plant's tau_s at the 5 s switch and makes
+    the gains for it: within 2 cm over [15, 16] s (measured 1.29 cm over [10, 20] s, as told).
+    Told (tau_m = 300), D15 alone, the same gains from the start (the chains are equal:
+    test_limit_id_finds_a_weaker_winch_from_the_delivered_torque); with limit_rule off the
+    told run diverged at the 15 s switch (1.30 m over [15, 15.5] s, 18.6 m by 16 s)."""
     r = loop.simulate_closed_loop("IBTSMC", "tuned", 2, t_end=16.0,
-                                  plant_params=pm.PlantParams(tau_max=300.0), tau_m=300.0)
+                                  plant_params=pm.PlantParams(tau_max=300.0))
     w = r["t"] >= 15.0
     assert np.isnan(r["failed_at"])
     assert np.max(np.abs(r["x"][w, 0] - r["ref"][w, 0])) <= 0.02

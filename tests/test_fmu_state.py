@@ -119,6 +119,27 @@ def test_closed_loop(fmu_dir, kind):
     _check_rollback(fmus, step)
 
 
+def test_closed_loop_after_the_chain_was_remade(fmu_dir):
+    """A state saved after the controller remade its chain (D17: a 150 N.m plant limit found
+    from the delivered torque tau_s at 4 ms) is restored with the remade chain's compiled
+    functions, not the ones the parameters make (the restore builds the controller from its
+    parameters first): the integral surface's lambda 30 -> 2.7 1/s is folded into them."""
+    plant = Fmu(fmu_dir / "CableDrivenVehicle.fmu", "plant",
+                {"uncertainty_case": 1, "tau_max": 150.0})
+    ctrl = Fmu(fmu_dir / "IBTSMC.fmu", "controller", {"trajectory_case": 1})
+
+    def step(k):
+        t = k * H
+        x = plant.f.get(*STATE_NAMES, "tau_s")
+        ctrl.f.set(**dict(zip(STATE_NAMES + ["tau_s"], x)))
+        out = ctrl.record()
+        plant.f.set(tau=out[ctrl.f.outputs.index("u")])
+        plant.f.slave.doStep(t, H)
+        ctrl.f.slave.doStep(t, H)
+        return out + plant.record()
+    _check_rollback([plant, ctrl], step)
+
+
 def test_closed_loop_through_winch(fmu_dir):
     """scenarios/case1_hydraulic.toml's loop, with a transport delay (the delay line)."""
     plant = Fmu(fmu_dir / "CableDrivenVehicle.fmu", "plant",

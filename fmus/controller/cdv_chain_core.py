@@ -51,6 +51,7 @@ Pure Python floats; unique file name across the project's FMUs (PythonFMU #228).
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Callable, Optional, Sequence
@@ -180,6 +181,10 @@ class _FiniteDifference:
 #: the compiled functions of a trace_key (ChainCore), per process: (chains, observer models)
 _TRACES: dict = {}
 TRACE_CACHE_SIZE = 8
+
+
+def _identity(value):
+    return value
 
 
 class ChainResult:
@@ -321,10 +326,18 @@ class ChainCore:
             self._phi_pos = {i: k for k, (_, _, i) in enumerate(self._phi)}
         self._two = ((options.sampled_do_rate or options.uncertainty_input)
                      and options.estimator == "IE" and options.derivative == "exact")
-        shared = _TRACES.pop(trace_key, None) if trace_key is not None else None
+        self.trace_key = trace_key
+        self._trace()
+
+    def _trace(self) -> None:
+        """The compiled functions of the chain for its gains and options: shared by the
+        instances of one trace_key in a process, traced by the first of them."""
+        key, fast = self.trace_key, self.fast
+        shared = _TRACES.pop(key, None) if key is not None else None
         if shared is not None:
             self._compiled, self._est_fn = shared
         else:
+            self._compiled, self._est_fn = {}, {}
             base = self.G
             for f in ((False, True) if self._switching else (False,)):
                 # each set's functions traced with its bandwidths (the tape folds the gains)
@@ -335,11 +348,23 @@ class ChainCore:
                 self._function(False)
                 if self._two:
                     self._function(True)
-            self.G, self.fast = base, False
-        if trace_key is not None:   # least recently used out
+            self.G, self.fast = base, fast
+        if key is not None:   # least recently used out
             if shared is None and len(_TRACES) >= TRACE_CACHE_SIZE:
                 del _TRACES[next(iter(_TRACES))]
-            _TRACES[trace_key] = (self._compiled, self._est_fn)
+            _TRACES[key] = (self._compiled, self._est_fn)
+        # which gains the functions fold, as code: an FMU state's restore keeps it (and the
+        # functions) while it writes the saved gains and trace_key (see after_restore)
+        self._traced_for = functools.partial(_identity, key)
+
+    def after_restore(self) -> None:
+        """Called by an FMU state's restore (cdv_fmi_common.restore) once the saved state is
+        written into this instance: the restore keeps the compiled functions of the chain
+        the FMU built from its parameters, which fold other gains than the saved ones when
+        the saved chain was remade since (D13's longer step, D17's torque limit): then
+        they are made again for the saved gains."""
+        if self.trace_key is None or self._traced_for() != self.trace_key:
+            self._trace()
 
     def _observer_model(self):
         """The observers' drive q_i = xi_{i+1} + f_i and own model est_i = W_i'Phi_i +

@@ -119,7 +119,7 @@ PAPER_LEVERS: dict[str, bool] = {"true_chain": False, "exact_derivatives": False
                                  # (new levers after the others: the FMU's value references
                                  # of the earlier ones stay)
                                  "ref_rates": False, "sample_rule": False, "limit_rule": False,
-                                 "read_ahead": False}
+                                 "read_ahead": False, "limit_id": False}
 
 #: tuned = paper + these named deviations (docs/reproduction.md "## Controllers" measures each):
 #: D1 true_chain, D2 exact_derivatives, D4 shaping_T, D5 gains, D6 state estimator (issue 9;
@@ -169,6 +169,12 @@ _TUNED_COMMON = {
     # Jacobi host diverged at 5 and 10 ms (1.22 and 2.02 cm with it). A Gauss-Seidel host
     # never reads there: every bundled run is byte-identical
     "read_ahead": True,
+    # D17 (2026-12-23): a winch weaker than the tau_m told, found from the delivered torque
+    # (the input tau_s) resting on a plateau below tau_m while the command goes beyond it:
+    # D15's rule then made for that limit (not told, 300 N.m: Case 2 diverged; 1.29 cm with
+    # it, as told). Nothing changes where no such plateau shows: every bundled run is
+    # byte-identical
+    "limit_id": True,
     # D14 (2026-12-23): the built-in reference previewed, its acceleration steps (Case 2 at 5
     # and 15 s) smoothed over +-1 s (x1r within 0.08 cm of x1d): the jerk's impulse, which no
     # 4th-order chain follows, becomes a bump of 0.4 m/s^3; the realistic Case 2 4.11 -> 3.63 cm
@@ -302,6 +308,13 @@ LEVER_DOC = {
                   "the tuned gains are made for): the integral sliding surface's lambda "
                   "scaled by (tau_m / 500)^2, so that the integral winds up less while a "
                   "weaker winch saturates (lever)",
+    "limit_id": "the winch's own torque limit, when lower than tau_m, found from the "
+                "delivered torque tau_s (the input, whether or not use_tau_s): a plateau "
+                "below tau_m (the same value to 1e-9 for 5 steps, above 10 % of tau_m: a "
+                "limiter's clip, not a noisy measurement) while the "
+                "command goes beyond it by 2 % in the same direction; the gains are then "
+                "made for that limit as limit_rule makes them for tau_m (remade if the "
+                "winch later delivers more; lever)",
     "read_ahead": "with state_estimator: outputs read after doStep and before the inputs of "
                   "the new instant are set (a Jacobi host such as libcosim) are evaluated at "
                   "the estimator's one-step prediction of the state, and the u read there is "
@@ -376,6 +389,22 @@ for _i in range(1, 7):
 ACT_SEPARATION = 0.1
 #: D15 limit_rule: the torque limit (N.m) the tuned gains are made for (the paper's tau_m)
 TAU_M_DESIGN = 500.0
+#: D17 limit_id: the delivered torque counts as resting on the winch's own limit after
+#: LIMIT_CONFIRM steps in which it kept its value to round-off (LIMIT_FLAT, relative: a
+#: limiter's clip, as the plant's sat and the winch's relief valve give it) while the
+#: command, now and the step before, went beyond it by LIMIT_MARGIN in the same direction.
+#: (With 1e-3 the hydraulic winch behind a 2.5 ms delay, its pressure building slowly at
+#: full spool opening, counted 466 N.m as its limit.) A measured torque with noise never
+#: shows such a plateau: then the limit must be told (tau_m). Only a plateau from LIMIT_MIN
+#: to LIMIT_TOP of tau_m counts (an unconnected tau_s stays 0; the told limit itself is
+#: within 2 % of tau_m). The gains are remade when the limit found moves by more than
+#: LIMIT_REBUILD (relative).
+LIMIT_FLAT = 1e-9
+LIMIT_MARGIN = 0.02
+LIMIT_CONFIRM = 5
+LIMIT_MIN = 0.1
+LIMIT_TOP = 0.98
+LIMIT_REBUILD = 0.05
 #: est_jump_lambda acts while the estimator's fast-gain weight on the vehicle's axis exceeds
 #: this (it is 1 at a detection and decays with est_jump_hold: for 0.6 s after the last one)
 JUMP_LAMBDA_WEIGHT = 0.05
@@ -478,9 +507,13 @@ def limit_scaled(vals: dict) -> dict:
     command is saturated, and a weaker winch saturates longer at Case 2's 15 s switch: at
     300 N.m told, the tuned I-BTSMC diverged (lambda = 10..15 tracked, 18 and 22 diverged;
     the rule's 10.8: 1.29 cm, 2.10 cm behind the row-2 noise). I-BC has no integral surface.
-    At TAU_M_DESIGN and above: unchanged (the same dict)."""
+    At TAU_M_DESIGN and above, or behind an actuator whose bandwidth is told (act_bw > 0):
+    unchanged (the same dict). There the cascade rule has slowed lambda already (30 -> 10.4
+    1/s at 24.8 Hz), and the rule's further factor cost 0.8-3.1 cm through the hydraulic
+    winch at 300 and 200 N.m, Case 2 and realistic Case 2 (docs/robustness.md, a weaker
+    winch)."""
     tm = vals["tau_m"]
-    if not vals["limit_rule"] or tm >= TAU_M_DESIGN:
+    if not vals["limit_rule"] or tm >= TAU_M_DESIGN or vals["act_bw"] > 0.0:
         return vals
     return dict(vals, **{"lambda": vals["lambda"] * (tm / TAU_M_DESIGN) ** 2})
 
@@ -682,6 +715,13 @@ class Controller:
         # D13: the gains for the sample period; until a step longer than h_design arrives, the
         # preset's (advance() rebuilds the chain for a longer one)
         self._sample_rule = bool(vals["sample_rule"])
+        # D17: the torque limit found (None: tau_m's), the largest torque delivered, and the
+        # plateau test's [steps, last |tau_s|, last u]
+        self._limit_id = bool(vals["limit_id"])
+        self.tau_lim = None
+        self._tau_peak = 0.0
+        self._lim_test = [0, 0.0, 0.0]
+        self._u_last = 0.0
         self.h_design = sample_free(limit_scaled(actuator_scaled(vals, kind)), kind)
         self.sample_note = None   # what the last rebuild for a longer step changed (logged)
         h0 = vals["sample_period"]
@@ -733,6 +773,8 @@ class Controller:
         actuator's scaling, D8) and, for a sample period h (D13; None: the parameters' own),
         sample_scaled."""
         vals, kind, opt = self.vals, self.kind, self._opt
+        if self.tau_lim is not None:   # D17: the winch's own limit, found below tau_m
+            vals = dict(vals, tau_m=self.tau_lim)
         g = limit_scaled(actuator_scaled(vals, kind))
         if h is not None:
             g = sample_scaled(g, kind, h)
@@ -754,8 +796,10 @@ class Controller:
         vals, kind = self.vals, self.kind
         gains, fast = self._gains_for(h) if gains_fast is None else gains_fast
         self._jump_lambda = fast is not None
+        self._core_h = h
         try:   # what determines the chain: the kind, every parameter, the known model, h
-            key = (kind, tuple(sorted(vals.items())), self.p) + (() if h is None else (h,))
+            key = ((kind, tuple(sorted(vals.items())), self.p) + (() if h is None else (h,))
+                   + (() if self.tau_lim is None else ("tau_lim", self.tau_lim)))
             hash(key)
         except TypeError:
             key = None
@@ -774,6 +818,21 @@ class Controller:
         gf = self._gains_for(h)
         if gf == (self._chain_gains, self._fast_gains):
             return
+        old_gains = self._chain_gains
+        self._swap_core(h, gf)
+        c = self._chain_gains["k3"] / old_gains["k3"]
+        new = self.core
+        self.sample_note = (f"communication step {h:.6g} s: gains made for it (sample_rule, "
+                            f"D13): inner loops x {c:.3g} of before, vehicle observer lambda2 "
+                            f"{self._chain_gains['lambda2']:.4g} 1/s"
+                            + (f" (jump {new._lams[True][2]:.4g} 1/s)" if new._switching
+                               else ", no jump observer"))
+        self._again = None
+        self.output(*self._last_call)
+
+    def _swap_core(self, h: Optional[float], gf: tuple) -> None:
+        """The chain rebuilt with the gains gf (for the sample period h, None: the
+        parameters' own), its states carried over bumplessly (see `_resample`)."""
         old, old_gains = self.core, self._chain_gains
         new = self._make_core(h, gf)
         S = list(old.S)
@@ -791,17 +850,64 @@ class Controller:
         new._tau_prev = old._tau_prev
         new._dhat_prev, new._dhat_rate = old._dhat_prev, dict(old._dhat_rate)
         self.core = new
-        c = self._chain_gains["k3"] / old_gains["k3"]
-        self.sample_note = (f"communication step {h:.6g} s: gains made for it (sample_rule, "
-                            f"D13): inner loops x {c:.3g} of before, vehicle observer lambda2 "
-                            f"{self._chain_gains['lambda2']:.4g} 1/s"
-                            + (f" (jump {new._lams[True][2]:.4g} 1/s)" if new._switching
-                               else ", no jump observer"))
+
+    def _identify_limit(self, tau_meas: float) -> None:
+        """D17 (lever limit_id): the winch's own torque limit from the delivered torque
+        tau_meas (N.m, the input tau_s of this instant) against the commands u of this instant
+        and the one before (the delivered torque of t_k is the command of t_k-1 under a
+        Gauss-Seidel host, of t_k under others): a plateau below tau_m (LIMIT_* above) is a
+        limit; the limit is at least the largest torque delivered so far (a winch that later
+        delivers more than the limit found remakes the gains for that). The gains are remade
+        as `limit_scaled` makes them for a told tau_m, the chain's states carried over
+        bumplessly, and the last output() redone with them (the command held over this step
+        was made with the old ones), as D13 does."""
+        a = abs(tau_meas)
+        if a > self._tau_peak:
+            self._tau_peak = a
+        u = self._u_last
+        n, a_prev, u_prev = self._lim_test
+        tm = self.vals["tau_m"]
+        beyond = a * (1.0 + LIMIT_MARGIN)
+        if (LIMIT_MIN * tm <= a < LIMIT_TOP * tm and u * tau_meas > 0.0
+                and u_prev * tau_meas > 0.0 and abs(u) > beyond and abs(u_prev) > beyond
+                and abs(a - a_prev) <= LIMIT_FLAT * a):
+            n += 1
+        else:
+            n = 0
+        self._lim_test = [n, a, u]
+        lim = self.tau_lim
+        if n >= LIMIT_CONFIRM:
+            found = a if a > self._tau_peak else self._tau_peak
+        elif lim is not None and self._tau_peak > lim * (1.0 + LIMIT_REBUILD):
+            found = self._tau_peak   # delivered more than the limit found: it is higher
+        else:
+            return
+        if found >= LIMIT_TOP * tm:
+            found = None             # the told limit after all
+        if found == lim or (found is not None and lim is not None
+                            and abs(found - lim) <= LIMIT_REBUILD * lim):
+            return
+        la = self._chain_gains.get("lambda")
+        self.tau_lim = found
+        gf = self._gains_for(self._core_h)
+        if gf == (self._chain_gains, self._fast_gains):
+            return   # the same gains for this limit (behind a told actuator: limit_scaled)
+        self._swap_core(self._core_h, gf)
+        lb = self._chain_gains.get("lambda")
+        self.sample_note = (f"torque limit {tm if found is None else found:.6g} N.m found from the "
+                            f"delivered torque (limit_id, D17; tau_m = {tm:.6g} N.m): gains made "
+                            f"for it" + ("" if la is None or la == lb else
+                                         f", integral surface lambda {la:.4g} -> {lb:.4g} 1/s"))
         self._again = None
         self.output(*self._last_call)
 
     # -- API ---------------------------------------------------------------------------------
     def reset(self, t0: float, x0: Sequence[float]) -> None:
+        if self.tau_lim is not None:   # D17: a new run starts from the told limit
+            self.tau_lim = None
+            self.core = self._make_core(self._core_h)
+        self._tau_peak = 0.0
+        self._lim_test = [0, 0.0, 0.0]
         self.core.reset(t0, x0)
         if self.est is not None:
             self.est.reset(x0)
@@ -916,6 +1022,7 @@ class Controller:
             out.update(z4=0.0, z5=0.0, d4_hat=d4, IE4=d4)
         out["tau_s_used"] = res.tau_s
         self._tau_used = res.tau_s   # the applied torque (sat(u) or the measured tau_s)
+        self._u_last = res.u         # the command (D17's plateau test)
         if not math.isfinite(sum(out.values())):   # one check; then name the output
             for k in OUTPUT_NAMES:
                 if not math.isfinite(out[k]):
@@ -1092,13 +1199,17 @@ class Controller:
                               for k in range(self.core.n + 1)])
         return self._coef[1]
 
-    def advance(self, t: float, dt: float, measurement: Optional[Sequence[float]] = None) -> None:
+    def advance(self, t: float, dt: float, measurement: Optional[Sequence[float]] = None,
+                torque: Optional[float] = None) -> None:
         """From t to t + dt, from the last output(). `measurement`: the measured x1..x6 of t
-        when that output was read ahead of it (measured = False)."""
+        when that output was read ahead of it (measured = False). `torque`: the delivered
+        torque of t (N.m, the input tau_s), for D17's limit (lever limit_id)."""
         if self._last is None:
             raise RuntimeError("advance() before output()")
         if self._sample_rule and dt > self.h_design:
             self._resample(dt)
+        if self._limit_id and torque is not None and math.isfinite(torque):
+            self._identify_limit(torque)
         if measurement is not None:   # (the outputs of t were read ahead of it: D16)
             if not math.isfinite(sum(measurement)):
                 _raise_non_finite(t, measurement)

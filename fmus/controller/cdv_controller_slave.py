@@ -250,10 +250,10 @@ class ControllerSlave(fmi.CdvSlave):
             # it), and the measurement that came after it corrects the estimator only
             if self._cache_kind != "ahead" or self.use_tau_s:
                 self._ahead(again=True)
-            self.ctrl.advance(t, dt, measurement=self._x())
+            self.ctrl.advance(t, dt, measurement=self._x(), torque=float(self.tau_s))
         else:
             self._compute(sample=True)
-            self.ctrl.advance(t, dt)
+            self.ctrl.advance(t, dt, torque=float(self.tau_s))
         note = self.ctrl.sample_note
         if note is not None:   # D13: the gains were made for a longer step (said once)
             self.ctrl.sample_note = None
