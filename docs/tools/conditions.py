@@ -10,8 +10,10 @@ same with D13 off (`controller.sample_rule=false`: the robust terms' layer as pr
 at up to 8 m/s, not a path; it is not run.)
 
 Weaker winch: Case 2 with the plant's torque limit tau_max = 300 and 200 N.m, the controller
-told (`controller.tau_m`) or not; max |plant.x1 - x1d| over [10, 20] s in cm, "diverged" when
-a run fails or errs by more than 1 m; and I-BTSMC at 300 N.m with the levers that were tried.
+told (`controller.tau_m`) or not, and not told with D17 off (`controller.limit_id=false`);
+max |plant.x1 - x1d| over [10, 20] s in cm, "diverged" when a run fails or errs by more than
+1 m; the same through the hydraulic winch (its `actuator.tau_max`, Case 2 and realistic Case
+2, I-BTSMC), also with D15 off; and I-BTSMC at 300 N.m with the levers that were tried.
 """
 from __future__ import annotations
 
@@ -56,17 +58,24 @@ def main(argv=None) -> None:
     a = ap.parse_args(argv)
     long_jobs = [(s, c, r, 100.0) for s in ("case1", "case1_sensors") for c in CONTROLLERS
                  for r in ((), ("controller.sample_rule=false",))]
-    weak = [(), ("plant.tau_max=300",), ("plant.tau_max=300", "controller.tau_m=300"),
-            ("plant.tau_max=200", "controller.tau_m=200")]
+    off = "controller.limit_id=false"
+    weak = [(), ("plant.tau_max=300", off), ("plant.tau_max=300",),
+            ("plant.tau_max=300", "controller.tau_m=300"), ("plant.tau_max=200", off),
+            ("plant.tau_max=200",), ("plant.tau_max=200", "controller.tau_m=200")]
     weak_jobs = [(s, c, w, 20.0) for s in ("case2", "case2_sensors") for c in CONTROLLERS for w in weak]
+    winch = [(f"actuator.tau_max={L}",) + x for L in (300, 200)
+             for x in ((off,), (), (f"controller.tau_m={L}",),
+                       (f"controller.tau_m={L}", "controller.limit_rule=false"))]
+    winch_jobs = [(s, "IBTSMC", w, 20.0) for s in ("case2_hydraulic", "case2_realistic")
+                  for w in winch]
     levers = [("controller.clamp_integral=true",), ("controller.lambda=10",),
               ("controller.act_bw=40",), ("controller.aw_start=true",),
               ("controller.est_jump_lambda=1",)]
     lever_jobs = [("case2", "IBTSMC", ("plant.tau_max=300", "controller.tau_m=300") + lv, 20.0)
                   for lv in levers] + [("case2", "IBTSMC", lv, 20.0) for lv in levers]
     with Pool(a.workers) as pool:
-        out = {job: (e, st) for job, e, st in pool.imap_unordered(errors, long_jobs + weak_jobs
-                                                                      + lever_jobs)}
+        out = {job: (e, st) for job, e, st in pool.imap_unordered(
+            errors, long_jobs + weak_jobs + winch_jobs + lever_jobs)}
     print("Case 1 to 100 s, max |x1 - x1d| in cm per window (D13 off in the second line):\n")
     print("| scenario | controller | D13 | " + " | ".join(f"[{a:g}, {b:g}] s" for a, b in WINDOWS) + " |")
     print("|---|---|---|" + "---|" * len(WINDOWS))
@@ -75,12 +84,22 @@ def main(argv=None) -> None:
         cells = [_cm(v) for v in (e or [None] * len(WINDOWS))]
         print(f"| {job[0]} | {job[1]} | {'off' if job[2] else 'on'} | " + " | ".join(cells) + " |")
     print("\nCase 2 through a weaker winch, max |x1 - x1d| over [10, 20] s in cm:\n")
-    print("| scenario | controller | 500 N.m | 300 N.m, not told | 300 N.m, told | 200 N.m, told |")
-    print("|---|---|---|---|---|---|")
+    print("| scenario | controller | 500 N.m | 300 N.m, not told, D17 off | 300 N.m, not told "
+          "| 300 N.m, told | 200 N.m, not told, D17 off | 200 N.m, not told | 200 N.m, told |")
+    print("|---|---|" + "---|" * len(weak))
     for s in ("case2", "case2_sensors"):
         for c in CONTROLLERS:
             cells = [_cm((out[(s, c, w, 20.0)][0] or [None])[0]) for w in weak]
             print(f"| {s} | {c} | " + " | ".join(cells) + " |")
+    print("\nI-BTSMC through the hydraulic winch of the given limit (actuator.tau_max), max |x1 - "
+          "x1d| over [10, 20] s in cm:\n")
+    print("| scenario | limit | not told, D17 off | not told | told | told, D15 off |")
+    print("|---|---|---|---|---|---|")
+    for s in ("case2_hydraulic", "case2_realistic"):
+        for L in (300, 200):
+            cells = [_cm((out[(s, "IBTSMC", w, 20.0)][0] or [None])[0]) for w in winch
+                     if w[0] == f"actuator.tau_max={L}"]
+            print(f"| {s} | {L} N.m | " + " | ".join(cells) + " |")
     print("\nI-BTSMC, Case 2, ideal sensors, with one lever set: at 300 N.m (told) / at 500 N.m:\n")
     print("| lever | 300 N.m | 500 N.m |")
     print("|---|---|---|")
