@@ -12,6 +12,7 @@ from cdvsim.fmus.controller import cdv_controller_core as cc
 from cdvsim.fmus.controller import cdv_state_estimator as se
 from cdvsim.fmus.plant import cdv_plant_model as pm
 from cdvsim.master import analyze, loop, run_cmd
+from fmi_helpers import open_fmu
 
 H = 1e-3
 
@@ -298,6 +299,20 @@ def test_limit_id_leaves_other_torques_alone(what, torque):
     assert c.tau_lim is None and c._chain_gains["lambda"] == 30.0
     off = _limit_loop(lambda k, u: max(-150.0, min(150.0, u)), limit_id=False)
     assert off.tau_lim is None
+
+
+def test_the_fmu_says_which_limit_it_found(fmu_dir):
+    """The FMU logs the limit found, once; before it, nothing (the initial command goes beyond
+    the delivered 150 N.m from the first steps on)."""
+    f = open_fmu(fmu_dir / "IBTSMC.fmu", instance="limited", start={"trajectory_case": 1})
+    f.set(tau_s=150.0)
+    f.slave.doStep(currentCommunicationPoint=0.0, communicationStepSize=H)
+    assert "limit_id" not in f.messages()
+    for k in range(1, 12):
+        f.slave.doStep(currentCommunicationPoint=k * H, communicationStepSize=H)
+    log = f.messages()
+    assert log.count("limit_id") == 1 and "torque limit 150 N.m" in log
+    f.close()
 
 
 def test_limit_id_raises_a_limit_the_winch_exceeds():
