@@ -301,6 +301,20 @@ def test_limit_id_leaves_other_torques_alone(what, torque):
     assert off.tau_lim is None
 
 
+def test_limit_id_needs_a_moving_command():
+    """A clip ignores the command's changes: an actuator of static gain 0.97 holding a command
+    that does not move shows a plateau 3 % below it, which is no limit; the same plateau under
+    a command that moves is one (the rule's test, on the commands given directly)."""
+    for moving, expected in ((False, None), (True, 300.0)):
+        c = cc.make_controller("IBTSMC", "tuned", 1)
+        c.reset(0.0, [0.0] * 6)
+        c.output(0.0, [0.0] * 6)
+        for k in range(10):
+            c._u_last = 309.3 + (k if moving else 0.0)
+            c._identify_limit(300.0)
+        assert c.tau_lim == expected
+
+
 def test_the_fmu_says_which_limit_it_found(fmu_dir):
     """The FMU logs the limit found, once; before it, nothing (the initial command goes beyond
     the delivered 150 N.m from the first steps on)."""

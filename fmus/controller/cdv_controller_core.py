@@ -312,7 +312,7 @@ LEVER_DOC = {
                 "delivered torque tau_s (the input, whether or not use_tau_s): a plateau "
                 "below tau_m (the same value to 1e-9 for 5 steps, above 10 % of tau_m: a "
                 "limiter's clip, not a noisy measurement) while the "
-                "command goes beyond it by 2 % in the same direction; the gains are then "
+                "command goes beyond it by 2 % in the same direction and moves; the gains are then "
                 "made for that limit as limit_rule makes them for tau_m (remade if the "
                 "winch later delivers more; lever)",
     "read_ahead": "with state_estimator: outputs read after doStep and before the inputs of "
@@ -392,7 +392,9 @@ TAU_M_DESIGN = 500.0
 #: D17 limit_id: the delivered torque counts as resting on the winch's own limit after
 #: LIMIT_CONFIRM steps in which it kept its value to round-off (LIMIT_FLAT, relative: a
 #: limiter's clip, as the plant's sat and the winch's relief valve give it) while the
-#: command, now and the step before, went beyond it by LIMIT_MARGIN in the same direction.
+#: command, now and the step before, went beyond it by LIMIT_MARGIN in the same direction and
+#: moved (by more than LIMIT_FLAT: a clip ignores the command's changes; an actuator of static
+#: gain 0.97 holding a constant command would otherwise show a plateau 3 % below it).
 #: (With 1e-3 the hydraulic winch behind a 2.5 ms delay, its pressure building slowly at
 #: full spool opening, counted 466 N.m as its limit.) A measured torque with noise never
 #: shows such a plateau: then the limit must be told (tau_m). Only a plateau from LIMIT_MIN
@@ -870,7 +872,7 @@ class Controller:
         beyond = a * (1.0 + LIMIT_MARGIN)
         if (LIMIT_MIN * tm <= a < LIMIT_TOP * tm and u * tau_meas > 0.0
                 and u_prev * tau_meas > 0.0 and abs(u) > beyond and abs(u_prev) > beyond
-                and abs(a - a_prev) <= LIMIT_FLAT * a):
+                and abs(a - a_prev) <= LIMIT_FLAT * a and abs(u - u_prev) > LIMIT_FLAT * abs(u)):
             n += 1
         else:
             n = 0
