@@ -279,16 +279,29 @@ def test_limit_id_finds_a_weaker_winch_from_the_delivered_torque():
     assert c.tau_lim is None and c._chain_gains["lambda"] == 30.0
 
 
+_HELD = [0.0]
+
+
+def _held_torque(k, u):
+    """The 150 N.m clip read through a 100 Hz torque sensor: a new sample every 10 steps."""
+    if k % 10 == 0:
+        _HELD[0] = max(-150.0, min(150.0, u))
+    return _HELD[0]
+
+
 @pytest.mark.parametrize("what,torque", [
     ("unconnected", lambda k, u: 0.0),
     ("the told limit", lambda k, u: max(-500.0, min(500.0, u))),
     ("noisy", lambda k, u: max(-150.0, min(150.0, u)) + 1e-3 * math.sin(7.0 * k)),
     ("lagging", None),
+    ("held", lambda k, u: _held_torque(k, u)),
 ])
 def test_limit_id_leaves_other_torques_alone(what, torque):
     """No limit where none shows as a plateau below tau_m: tau_s unconnected (0), the told
     500 N.m itself, a torque measurement with 1 mN.m of noise on the 150 N.m clip, a
-    first-order actuator (10 ms) closing on the command; and with the lever off."""
+    first-order actuator (10 ms) closing on the command, the clip read through a 100 Hz
+    sensor (its held samples are plateaus, but the channel repeated its values before each);
+    and with the lever off."""
     if torque is None:
         state = [0.0]
 
@@ -311,7 +324,7 @@ def test_limit_id_needs_a_moving_command():
         c.output(0.0, [0.0] * 6)
         for k in range(10):
             c._u_last = 309.3 + (k if moving else 0.0)
-            c._identify_limit(300.0)
+            c._identify_limit(300.0, H)
         assert c.tau_lim == expected
 
 
@@ -337,6 +350,16 @@ def test_limit_id_raises_a_limit_the_winch_exceeds():
     c = _limit_loop(more, steps=41)
     assert c.tau_lim == 200.0
     assert c._chain_gains["lambda"] == pytest.approx(30.0 * 0.16, rel=1e-12)
+
+
+def test_a_300_nm_winch_not_told_is_found_at_5_ms():
+    """At a 5 ms communication step Case 2's 300 N.m first saturates at the 15 s switch: found
+    in 2 steps (LIMIT_CONFIRM_S = 5 ms; in 5 steps, 25 ms, the run diverged), 1.52 cm over
+    [10, 20] s as told (1.53 cm); within 2 cm over [15, 16] s."""
+    prep = run_cmd.prepare("case2", None, None, ["plant.tau_max=300"], step_size=0.005)
+    res = run_cmd.execute(run_cmd.shorten(prep, 16.0), "monolithic")
+    s = run_cmd.summary(prep, res, "monolithic")
+    assert res.status == "ok" and s["errors"]["x1_true"]["max_abs"] < 0.02
 
 
 def test_a_300_nm_winch_not_told_tracks_case_2_past_the_switch():

@@ -13,27 +13,34 @@ Weaker winch: Case 2 with the plant's torque limit tau_max = 300 and 200 N.m, th
 told (`controller.tau_m`) or not, and not told with D17 off (`controller.limit_id=false`);
 max |plant.x1 - x1d| over [10, 20] s in cm, "diverged" when a run fails or errs by more than
 1 m; the same through the hydraulic winch (its `actuator.tau_max`, Case 2 and realistic Case
-2, I-BTSMC), also with D15 off; and I-BTSMC at 300 N.m with the levers that were tried.
+2, I-BTSMC), also with D15 off; at 300 N.m not told and told at a 5 ms step, and under a
+Jacobi host (the `jacobi` master) at 1 ms; and I-BTSMC at 300 N.m with the levers that were
+tried.
 """
 from __future__ import annotations
 
 import argparse
 import math
+import tempfile
 from multiprocessing import Pool
+from pathlib import Path
 
 import numpy as np
 
 from cdvsim.master import run_cmd
 from cdvsim.master.robustness import DIVERGED_M as DIVERGED
+from jacobi_grid import jacobi_copy
 
 CONTROLLERS = ("IBTSMC", "ABTSMC", "IBC")
 WINDOWS = ((10.0, 20.0), (20.0, 40.0), (40.0, 60.0), (60.0, 100.0))
 
 
 def errors(job):
-    """(job, [max |x1 - x1d| (m) per window that the run covers], status)."""
-    scenario, controller, sets, t_end = job
-    prep = run_cmd.prepare(scenario, controller, None, list(sets), stop_time=t_end)
+    """(job, [max |x1 - x1d| (m) per window that the run covers], status); job = (scenario,
+    controller, sets, t_end[, communication step])."""
+    scenario, controller, sets, t_end = job[:4]
+    prep = run_cmd.prepare(scenario, controller, None, list(sets), stop_time=t_end,
+                           step_size=job[4] if len(job) > 4 else None)
     res = run_cmd.execute(prep, mode="monolithic")
     t = np.asarray(res.times)
     if res.status != "ok" or len(t) < 2:
@@ -68,6 +75,13 @@ def main(argv=None) -> None:
                        (f"controller.tau_m={L}", "controller.limit_rule=false"))]
     winch_jobs = [(s, "IBTSMC", w, 20.0) for s in ("case2_hydraulic", "case2_realistic")
                   for w in winch]
+    tmp = tempfile.mkdtemp()
+    jac = {c: str(jacobi_copy(c, Path(tmp))) for c in ("case2", "case2_sensors")}
+    told = ("plant.tau_max=300", "controller.tau_m=300")
+    host_jobs = ([(c, "IBTSMC", w, 20.0, 0.005) for c in ("case2", "case2_sensors")
+                  for w in (("plant.tau_max=300",), told)]
+                 + [(jac[c], "IBTSMC", w, 20.0) for c in ("case2", "case2_sensors")
+                    for w in (("plant.tau_max=300",), told)])
     levers = [("controller.clamp_integral=true",), ("controller.lambda=10",),
               ("controller.act_bw=40",), ("controller.aw_start=true",),
               ("controller.est_jump_lambda=1",)]
@@ -75,7 +89,7 @@ def main(argv=None) -> None:
                   for lv in levers] + [("case2", "IBTSMC", lv, 20.0) for lv in levers]
     with Pool(a.workers) as pool:
         out = {job: (e, st) for job, e, st in pool.imap_unordered(
-            errors, long_jobs + weak_jobs + winch_jobs + lever_jobs)}
+            errors, long_jobs + weak_jobs + winch_jobs + host_jobs + lever_jobs)}
     print("Case 1 to 100 s, max |x1 - x1d| in cm per window (D13 off in the second line):\n")
     print("| scenario | controller | D13 | " + " | ".join(f"[{a:g}, {b:g}] s" for a, b in WINDOWS) + " |")
     print("|---|---|---|" + "---|" * len(WINDOWS))
@@ -100,6 +114,16 @@ def main(argv=None) -> None:
             cells = [_cm((out[(s, "IBTSMC", w, 20.0)][0] or [None])[0]) for w in winch
                      if w[0] == f"actuator.tau_max={L}"]
             print(f"| {s} | {L} N.m | " + " | ".join(cells) + " |")
+    print("\nI-BTSMC at 300 N.m, not told / told, at a 5 ms step (Gauss-Seidel) and under a "
+          "Jacobi host at 1 ms, max |x1 - x1d| over [10, 20] s in cm:\n")
+    print("| scenario | 5 ms | Jacobi host, 1 ms |")
+    print("|---|---|---|")
+    for c in ("case2", "case2_sensors"):
+        five = " / ".join(_cm((out[(c, "IBTSMC", w, 20.0, 0.005)][0] or [None])[0])
+                          for w in (("plant.tau_max=300",), told))
+        host = " / ".join(_cm((out[(jac[c], "IBTSMC", w, 20.0)][0] or [None])[0])
+                          for w in (("plant.tau_max=300",), told))
+        print(f"| {c} | {five} | {host} |")
     print("\nI-BTSMC, Case 2, ideal sensors, with one lever set: at 300 N.m (told) / at 500 N.m:\n")
     print("| lever | 300 N.m | 500 N.m |")
     print("|---|---|---|")

@@ -310,8 +310,8 @@ LEVER_DOC = {
                   "weaker winch saturates (lever)",
     "limit_id": "the winch's own torque limit, when lower than tau_m, found from the "
                 "delivered torque tau_s (the input, whether or not use_tau_s): a plateau "
-                "below tau_m (the same value to 1e-9 for 5 steps, above 10 % of tau_m: a "
-                "limiter's clip, not a noisy measurement) while the "
+                "below tau_m (the same value to 1e-9 for 5 ms, at least 2 steps, above 10 % of tau_m: a "
+                "limiter's clip, not a noisy measurement nor a slower sensor's held sample) while the "
                 "command goes beyond it by 2 % in the same direction and moves; the gains are then "
                 "made for that limit as limit_rule makes them for tau_m (remade if the "
                 "winch later delivers more; lever)",
@@ -390,7 +390,9 @@ ACT_SEPARATION = 0.1
 #: D15 limit_rule: the torque limit (N.m) the tuned gains are made for (the paper's tau_m)
 TAU_M_DESIGN = 500.0
 #: D17 limit_id: the delivered torque counts as resting on the winch's own limit after
-#: LIMIT_CONFIRM steps in which it kept its value to round-off (LIMIT_FLAT, relative: a
+#: LIMIT_CONFIRM_S seconds (at least LIMIT_CONFIRM_MIN steps: at 5 ms, 5 steps found Case 2's
+#: 300 N.m 25 ms into its saturation at the 15 s switch, too late: diverged; 2 steps, 1.52
+#: cm, as told) in which it kept its value to round-off (LIMIT_FLAT, relative: a
 #: limiter's clip, as the plant's sat and the winch's relief valve give it) while the
 #: command, now and the step before, went beyond it by LIMIT_MARGIN in the same direction and
 #: moved (by more than LIMIT_FLAT: a clip ignores the command's changes; an actuator of static
@@ -400,10 +402,15 @@ TAU_M_DESIGN = 500.0
 #: shows such a plateau: then the limit must be told (tau_m). Only a plateau from LIMIT_MIN
 #: to LIMIT_TOP of tau_m counts (an unconnected tau_s stays 0; the told limit itself is
 #: within 2 % of tau_m). The gains are remade when the limit found moves by more than
-#: LIMIT_REBUILD (relative).
+#: LIMIT_REBUILD (relative). A torque channel that repeats its values (a sensor sampled slower
+#: than the controller holds them) shows plateaus that are no clip: a plateau counts only if
+#: the channel's value changed at each of the LIMIT_FRESH steps before it (at the start of a
+#: run, at each step since the first: a winch saturated from its first command is found).
 LIMIT_FLAT = 1e-9
 LIMIT_MARGIN = 0.02
-LIMIT_CONFIRM = 5
+LIMIT_CONFIRM_S = 0.005
+LIMIT_CONFIRM_MIN = 2
+LIMIT_FRESH = 3
 LIMIT_MIN = 0.1
 LIMIT_TOP = 0.98
 LIMIT_REBUILD = 0.05
@@ -722,7 +729,7 @@ class Controller:
         self._limit_id = bool(vals["limit_id"])
         self.tau_lim = None
         self._tau_peak = 0.0
-        self._lim_test = [0, 0.0, 0.0]
+        self._lim_test = [0, 0.0, 0.0, 0, False, 0]
         self._u_last = 0.0
         self.h_design = sample_free(limit_scaled(actuator_scaled(vals, kind)), kind)
         self.sample_note = None   # what the last rebuild for a longer step changed (logged)
@@ -853,7 +860,7 @@ class Controller:
         new._dhat_prev, new._dhat_rate = old._dhat_prev, dict(old._dhat_rate)
         self.core = new
 
-    def _identify_limit(self, tau_meas: float) -> None:
+    def _identify_limit(self, tau_meas: float, dt: float) -> None:
         """D17 (lever limit_id): the winch's own torque limit from the delivered torque
         tau_meas (N.m, the input tau_s of this instant) against the commands u of this instant
         and the one before (the delivered torque of t_k is the command of t_k-1 under a
@@ -867,18 +874,21 @@ class Controller:
         if a > self._tau_peak:
             self._tau_peak = a
         u = self._u_last
-        n, a_prev, u_prev = self._lim_test
+        n, a_prev, u_prev, changed, fresh, seen = self._lim_test
         tm = self.vals["tau_m"]
         beyond = a * (1.0 + LIMIT_MARGIN)
         if (LIMIT_MIN * tm <= a < LIMIT_TOP * tm and u * tau_meas > 0.0
                 and u_prev * tau_meas > 0.0 and abs(u) > beyond and abs(u_prev) > beyond
                 and abs(a - a_prev) <= LIMIT_FLAT * a and abs(u - u_prev) > LIMIT_FLAT * abs(u)):
+            if n == 0:   # a fresh channel until now, or one that holds its samples
+                fresh = changed >= (LIMIT_FRESH if seen > LIMIT_FRESH else seen - 1)
             n += 1
         else:
             n = 0
-        self._lim_test = [n, a, u]
+        self._lim_test = [n, a, u, 0 if a == a_prev else changed + 1, fresh, seen + 1]
         lim = self.tau_lim
-        if n >= LIMIT_CONFIRM:
+        need = round(LIMIT_CONFIRM_S / dt)
+        if n >= (LIMIT_CONFIRM_MIN if need < LIMIT_CONFIRM_MIN else need) and fresh:
             found = a if a > self._tau_peak else self._tau_peak
         elif lim is not None and self._tau_peak > lim * (1.0 + LIMIT_REBUILD):
             found = self._tau_peak   # delivered more than the limit found: it is higher
@@ -909,7 +919,7 @@ class Controller:
             self.tau_lim = None
             self.core = self._make_core(self._core_h)
         self._tau_peak = 0.0
-        self._lim_test = [0, 0.0, 0.0]
+        self._lim_test = [0, 0.0, 0.0, 0, False, 0]
         self.core.reset(t0, x0)
         if self.est is not None:
             self.est.reset(x0)
@@ -1211,7 +1221,7 @@ class Controller:
         if self._sample_rule and dt > self.h_design:
             self._resample(dt)
         if self._limit_id and torque is not None and math.isfinite(torque):
-            self._identify_limit(torque)
+            self._identify_limit(torque, dt)
         if measurement is not None:   # (the outputs of t were read ahead of it: D16)
             if not math.isfinite(sum(measurement)):
                 _raise_non_finite(t, measurement)
