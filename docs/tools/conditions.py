@@ -85,11 +85,14 @@ def main(argv=None) -> None:
     levers = [("controller.clamp_integral=true",), ("controller.lambda=10",),
               ("controller.act_bw=40",), ("controller.aw_start=true",),
               ("controller.est_jump_lambda=1",)]
-    lever_jobs = [("case2", "IBTSMC", ("plant.tau_max=300", "controller.tau_m=300") + lv, 20.0)
+    lever_jobs = [("case2", "IBTSMC", told + lv, 20.0)
                   for lv in levers] + [("case2", "IBTSMC", lv, 20.0) for lv in levers]
     with Pool(a.workers) as pool:
         out = {job: (e, st) for job, e, st in pool.imap_unordered(
             errors, long_jobs + weak_jobs + winch_jobs + host_jobs + lever_jobs)}
+    def first(job) -> str:   # max |x1 - x1d| over [10, 20] s, in cm
+        return _cm((out[job][0] or [None])[0])
+
     print("Case 1 to 100 s, max |x1 - x1d| in cm per window (D13 off in the second line):\n")
     print("| scenario | controller | D13 | " + " | ".join(f"[{a:g}, {b:g}] s" for a, b in WINDOWS) + " |")
     print("|---|---|---|" + "---|" * len(WINDOWS))
@@ -103,7 +106,7 @@ def main(argv=None) -> None:
     print("|---|---|" + "---|" * len(weak))
     for s in ("case2", "case2_sensors"):
         for c in CONTROLLERS:
-            cells = [_cm((out[(s, c, w, 20.0)][0] or [None])[0]) for w in weak]
+            cells = [first((s, c, w, 20.0)) for w in weak]
             print(f"| {s} | {c} | " + " | ".join(cells) + " |")
     print("\nI-BTSMC through the hydraulic winch of the given limit (actuator.tau_max), max |x1 - "
           "x1d| over [10, 20] s in cm:\n")
@@ -111,7 +114,7 @@ def main(argv=None) -> None:
     print("|---|---|---|---|---|---|")
     for s in ("case2_hydraulic", "case2_realistic"):
         for L in (300, 200):
-            cells = [_cm((out[(s, "IBTSMC", w, 20.0)][0] or [None])[0]) for w in winch
+            cells = [first((s, "IBTSMC", w, 20.0)) for w in winch
                      if w[0] == f"actuator.tau_max={L}"]
             print(f"| {s} | {L} N.m | " + " | ".join(cells) + " |")
     print("\nI-BTSMC at 300 N.m, not told / told, at a 5 ms step (Gauss-Seidel) and under a "
@@ -119,18 +122,16 @@ def main(argv=None) -> None:
     print("| scenario | 5 ms | Jacobi host, 1 ms |")
     print("|---|---|---|")
     for c in ("case2", "case2_sensors"):
-        five = " / ".join(_cm((out[(c, "IBTSMC", w, 20.0, 0.005)][0] or [None])[0])
+        five = " / ".join(first((c, "IBTSMC", w, 20.0, 0.005))
                           for w in (("plant.tau_max=300",), told))
-        host = " / ".join(_cm((out[(jac[c], "IBTSMC", w, 20.0)][0] or [None])[0])
-                          for w in (("plant.tau_max=300",), told))
+        host = " / ".join(first((jac[c], "IBTSMC", w, 20.0)) for w in (("plant.tau_max=300",), told))
         print(f"| {c} | {five} | {host} |")
     print("\nI-BTSMC, Case 2, ideal sensors, with one lever set: at 300 N.m (told) / at 500 N.m:\n")
     print("| lever | 300 N.m | 500 N.m |")
     print("|---|---|---|")
     for lv in levers:
-        a300 = (out[("case2", "IBTSMC", ("plant.tau_max=300", "controller.tau_m=300") + lv, 20.0)][0] or [None])[0]
-        a500 = (out[("case2", "IBTSMC", lv, 20.0)][0] or [None])[0]
-        print(f"| `{' '.join(lv)}` | {_cm(a300)} | {_cm(a500)} |")
+        print(f"| `{' '.join(lv)}` | {first(('case2', 'IBTSMC', told + lv, 20.0))} | "
+              f"{first(('case2', 'IBTSMC', lv, 20.0))} |")
 
 
 if __name__ == "__main__":
