@@ -887,8 +887,7 @@ class Controller:
             n = 0
         self._lim_test = [n, a, u, 0 if a == a_prev else changed + 1, fresh, seen + 1]
         lim = self.tau_lim
-        need = round(LIMIT_CONFIRM_S / dt)
-        if n >= (LIMIT_CONFIRM_MIN if need < LIMIT_CONFIRM_MIN else need) and fresh:
+        if n >= LIMIT_CONFIRM_MIN and fresh and n >= round(LIMIT_CONFIRM_S / dt):
             found = a if a > self._tau_peak else self._tau_peak
         elif lim is not None and self._tau_peak > lim * (1.0 + LIMIT_REBUILD):
             found = self._tau_peak   # delivered more than the limit found: it is higher
