@@ -140,7 +140,7 @@ def check_monolithic(prep: Prepared) -> None:
 
 def shorten(prep: Prepared, stop_time: float) -> Prepared:
     """A shorter horizon (tests, quick looks): stop at stop_time (on the step grid), the
-    window becomes the second half of the run."""
+    window becomes the second half of the run. Changes `prep` itself, and returns it."""
     from dataclasses import replace
     sc = prep.scenario
     n = max(1, round((stop_time - sc.start_time) / sc.step_size))
