@@ -310,11 +310,11 @@ LEVER_DOC = {
                   "weaker winch saturates (lever)",
     "limit_id": "the winch's own torque limit, when lower than tau_m, found from the "
                 "delivered torque tau_s (the input, whether or not use_tau_s): a plateau "
-                "below tau_m (the same value to 1e-9 for 5 ms, at least 2 steps, above 10 % of tau_m: a "
-                "limiter's clip, not a noisy measurement nor a slower sensor's held sample) while the "
-                "command goes beyond it by 2 % in the same direction and moves; the gains are then "
-                "made for that limit as limit_rule makes them for tau_m (remade if the "
-                "winch later delivers more; lever)",
+                "below tau_m (the same value to 1e-9 for 5 ms, at least 2 steps, above 10 % "
+                "of tau_m: a limiter's clip, not a noisy measurement nor a slower sensor's "
+                "held sample) while the command goes beyond it by 2 % in the same direction "
+                "and moves; the gains are then made for that limit as limit_rule makes them "
+                "for tau_m (remade if the winch later delivers more; lever)",
     "read_ahead": "with state_estimator: outputs read after doStep and before the inputs of "
                   "the new instant are set (a Jacobi host such as libcosim) are evaluated at "
                   "the estimator's one-step prediction of the state, and the u read there is "
@@ -725,7 +725,8 @@ class Controller:
         # preset's (advance() rebuilds the chain for a longer one)
         self._sample_rule = bool(vals["sample_rule"])
         # D17: the torque limit found (None: tau_m's), the largest torque delivered, and the
-        # plateau test's [steps, last |tau_s|, last u]
+        # plateau test's [plateau steps, last |tau_s|, last u, steps tau_s changed in a row,
+        # whether it had before this plateau, steps seen]
         self._limit_id = bool(vals["limit_id"])
         self.tau_lim = None
         self._tau_peak = 0.0
@@ -1219,7 +1220,7 @@ class Controller:
             raise RuntimeError("advance() before output()")
         if self._sample_rule and dt > self.h_design:
             self._resample(dt)
-        if self._limit_id and torque is not None and math.isfinite(torque):
+        if self._limit_id and torque is not None and dt > 0.0 and math.isfinite(torque):
             self._identify_limit(torque, dt)
         if measurement is not None:   # (the outputs of t were read ahead of it: D16)
             if not math.isfinite(sum(measurement)):
