@@ -183,12 +183,13 @@ def test_external_reference_table_equals_builtin(tmp_path, capsys):
 
 
 @needs_controllers
-@pytest.mark.parametrize("case,horizon", [("case1", 6.0), ("case2", 6.0),
+@pytest.mark.parametrize("case,horizon", [("case1", 3.0), ("case2", 6.0),
                                           ("case2_realistic", 1.0)])
 def test_cosim_equals_monolithic(case, horizon):
-    """The FMI path against the same slave classes in this process, over 6 s (Case 2's first
-    switch, t = 5 s, included): the same numbers bit for bit (the same Python code on the same
-    floats), so a longer run proves nothing more. The realistic suite (plant, Sensors,
+    """The FMI path against the same slave classes in this process, over 6 s in Case 2 (its
+    first switch, t = 5 s, included) and 3 s in Case 1 (no switch; the transient): the same
+    numbers bit for bit (the same Python code on the same floats), so a longer run proves
+    nothing more. The realistic suite (plant, Sensors,
     HydraulicWinch, controller; the 10 Hz DVL, latencies, the winch's load observer) over 1 s:
     the tests of its rows run monolithic on these grounds (tests/test_actuator_aware.py)."""
     from cdvsim.master import run_cmd

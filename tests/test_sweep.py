@@ -84,7 +84,9 @@ def test_sweep_on_a_local_cluster_is_deterministic_and_keeps_failures(short_case
 
 def test_sweep_runs_the_three_controllers_on_the_same_plants(short_case1, tmp_path):
     out = tmp_path / "all"
-    assert cli.main(["sweep", str(short_case1), "--samples", "2", "--workers", "2",
+    # (one worker: the rows' order and plants are the property; that the number of workers
+    # changes nothing is the test above)
+    assert cli.main(["sweep", str(short_case1), "--samples", "2", "--workers", "1",
                      "--out", str(out)]) == 0
     rows = _read(out / "summary.csv")
     assert [(r["sample"], r["controller"]) for r in rows] == [
