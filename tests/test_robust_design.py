@@ -723,14 +723,16 @@ def test_jump_boost_falls_behind_noisier_sensors(monkeypatch):
     """Behind ten times the row-2 noise (1 cm, 10 cm/s, ...) a 100-fold q2 after the 15 s switch
     made Case 2 diverge (97 m over the full run); the boost falls with the square of the noise
     above the design level (1 mm), so there it is 1 (5.3 cm over [10, 20] s, as without the
-    detector). Uncapped, the run leaves the reference between 16 and 18 s (40 m at 18 s).
-    With est_jump_q = 100 set (the default until 2026-12-23, now 10 for I-BTSMC and I-BC):
-    the fall matters most for a large factor."""
+    detector; 6.33 cm over [14.5, 16] s, as over [14.5, 18] s). Uncapped, the run now fails at
+    the 5 s switch (the plant's state non-finite at 5.017 s; it left the reference between 16
+    and 18 s before the detector's later changes). With est_jump_q = 100 set (the default
+    until 2026-12-23, now 10 for I-BTSMC and I-BC): the fall matters most for a large factor.
+    Run to 16 s: the switch and 1 s after it."""
     q100 = ("controller.est_jump_q=100",)
-    st, err = _case2_noise_scaled(10.0, extra=q100)
+    st, err = _case2_noise_scaled(10.0, t_end=16.0, extra=q100)
     assert st == "ok" and err < 0.1
     monkeypatch.setattr(se.StateEstimator, "jump_boost", lambda self: self.jump_q)
-    st, err = _case2_noise_scaled(10.0, extra=q100)
+    st, err = _case2_noise_scaled(10.0, t_end=16.0, extra=q100)
     assert st != "ok" or err > 0.5     # the fall of the boost does the work
 
 
