@@ -51,7 +51,6 @@ Pure Python floats; unique file name across the project's FMUs (PythonFMU #228).
 """
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
 from typing import Callable, Optional, Sequence
@@ -181,10 +180,6 @@ class _FiniteDifference:
 #: the compiled functions of a trace_key (ChainCore), per process: (chains, observer models)
 _TRACES: dict = {}
 TRACE_CACHE_SIZE = 8
-
-
-def _identity(value):
-    return value
 
 
 class ChainResult:
@@ -355,7 +350,7 @@ class ChainCore:
             _TRACES[key] = (self._compiled, self._est_fn)
         # which gains the functions fold, as code: an FMU state's restore keeps it (and the
         # functions) while it writes the saved gains and trace_key (see after_restore)
-        self._traced_for = functools.partial(_identity, key)
+        self._traced_for = lambda: key
 
     def after_restore(self) -> None:
         """Called by an FMU state's restore (cdv_fmi_common.restore) once the saved state is

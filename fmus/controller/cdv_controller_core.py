@@ -825,11 +825,9 @@ class Controller:
         step was made with the old ones). Gains that the longer step leaves as they were (a
         controller without the jump observer up to 5 ms): nothing is rebuilt."""
         self.h_design = h
-        gf = self._gains_for(h)
-        if gf == (self._chain_gains, self._fast_gains):
-            return
         old_gains = self._chain_gains
-        self._swap_core(h, gf)
+        if not self._remake_chain(h, self._gains_for(h)):
+            return
         c = self._chain_gains["k3"] / old_gains["k3"]
         new = self.core
         self.sample_note = (f"communication step {h:.6g} s: gains made for it (sample_rule, "
@@ -837,12 +835,13 @@ class Controller:
                             f"{self._chain_gains['lambda2']:.4g} 1/s"
                             + (f" (jump {new._lams[True][2]:.4g} 1/s)" if new._switching
                                else ", no jump observer"))
-        self._again = None
-        self.output(*self._last_call)
 
-    def _swap_core(self, h: Optional[float], gf: tuple) -> None:
+    def _remake_chain(self, h: Optional[float], gf: tuple) -> bool:
         """The chain rebuilt with the gains gf (for the sample period h, None: the
-        parameters' own), its states carried over bumplessly (see `_resample`)."""
+        parameters' own), its states carried over bumplessly (see `_resample`), and the last
+        output() redone with it; False, and nothing done, when gf are its gains already."""
+        if gf == (self._chain_gains, self._fast_gains):
+            return False
         old, old_gains = self.core, self._chain_gains
         new = self._make_core(h, gf)
         S = list(old.S)
@@ -860,6 +859,9 @@ class Controller:
         new._tau_prev = old._tau_prev
         new._dhat_prev, new._dhat_rate = old._dhat_prev, dict(old._dhat_rate)
         self.core = new
+        self._again = None
+        self.output(*self._last_call)
+        return True
 
     def _identify_limit(self, tau_meas: float, dt: float) -> None:
         """D17 (lever limit_id): the winch's own torque limit from the delivered torque
@@ -901,17 +903,13 @@ class Controller:
             return
         la = self._chain_gains.get("lambda")
         self.tau_lim = found
-        gf = self._gains_for(self._core_h)
-        if gf == (self._chain_gains, self._fast_gains):
+        if not self._remake_chain(self._core_h, self._gains_for(self._core_h)):
             return   # the same gains for this limit (behind a told actuator: limit_scaled)
-        self._swap_core(self._core_h, gf)
         lb = self._chain_gains.get("lambda")
         self.sample_note = (f"torque limit {tm if found is None else found:.6g} N.m found from the "
                             f"delivered torque (limit_id, D17; tau_m = {tm:.6g} N.m): gains made "
                             f"for it" + ("" if la is None or la == lb else
                                          f", integral surface lambda {la:.4g} -> {lb:.4g} 1/s"))
-        self._again = None
-        self.output(*self._last_call)
 
     # -- API ---------------------------------------------------------------------------------
     def reset(self, t0: float, x0: Sequence[float]) -> None:

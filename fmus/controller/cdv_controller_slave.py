@@ -243,6 +243,7 @@ class ControllerSlave(fmi.CdvSlave):
         return out
 
     def step(self, t: float, dt: float) -> None:
+        tau = float(self.tau_s)   # the delivered torque (D17's limit)
         if self._u_kind == "ahead":
             # the host applies the u it read ahead of the measurement: the controller steps
             # from that evaluation (again if another was made since), with the torque measured
@@ -250,10 +251,10 @@ class ControllerSlave(fmi.CdvSlave):
             # it), and the measurement that came after it corrects the estimator only
             if self._cache_kind != "ahead" or self.use_tau_s:
                 self._ahead(again=True)
-            self.ctrl.advance(t, dt, measurement=self._x(), torque=float(self.tau_s))
+            self.ctrl.advance(t, dt, measurement=self._x(), torque=tau)
         else:
             self._compute(sample=True)
-            self.ctrl.advance(t, dt, torque=float(self.tau_s))
+            self.ctrl.advance(t, dt, torque=tau)
         note = self.ctrl.sample_note
         if note is not None:   # D13: the gains were made for a longer step (said once)
             self.ctrl.sample_note = None
