@@ -29,6 +29,7 @@ import numpy as np
 
 from cdvsim.master import run_cmd
 from cdvsim.master.robustness import DIVERGED_M as DIVERGED
+from grid import print_table
 from jacobi_grid import jacobi_copy
 
 CONTROLLERS = ("IBTSMC", "ABTSMC", "IBC")
@@ -90,49 +91,37 @@ def main(argv=None) -> None:
     with Pool(a.workers) as pool:
         out = {job: (e, st) for job, e, st in pool.imap_unordered(
             errors, long_jobs + weak_jobs + winch_jobs + host_jobs + lever_jobs)}
+
     def first(job) -> str:   # max |x1 - x1d| over [10, 20] s, in cm
         return _cm((out[job][0] or [None])[0])
 
     print("Case 1 to 100 s, max |x1 - x1d| in cm per window (D13 off in the second line):\n")
-    print("| scenario | controller | D13 | " + " | ".join(f"[{a:g}, {b:g}] s" for a, b in WINDOWS) + " |")
-    print("|---|---|---|" + "---|" * len(WINDOWS))
-    for job in long_jobs:
-        e, _ = out[job]
-        cells = [_cm(v) for v in (e or [None] * len(WINDOWS))]
-        print(f"| {job[0]} | {job[1]} | {'off' if job[2] else 'on'} | " + " | ".join(cells) + " |")
+    print_table(["scenario", "controller", "D13"] + [f"[{a:g}, {b:g}] s" for a, b in WINDOWS],
+                [[job[0], job[1], "off" if job[2] else "on"]
+                 + [_cm(v) for v in (out[job][0] or [None] * len(WINDOWS))] for job in long_jobs])
     print("\nCase 2 through a weaker winch, max |x1 - x1d| over [10, 20] s in cm:\n")
-    print("| scenario | controller | 500 N.m | 300 N.m, not told, D17 off | 300 N.m, not told "
-          "| 300 N.m, told | 200 N.m, not told, D17 off | 200 N.m, not told | 200 N.m, told |")
-    print("|---|---|" + "---|" * len(weak))
-    for s in ("case2", "case2_sensors"):
-        for c in CONTROLLERS:
-            cells = [first((s, c, w, 20.0)) for w in weak]
-            print(f"| {s} | {c} | " + " | ".join(cells) + " |")
+    print_table(["scenario", "controller", "500 N.m", "300 N.m, not told, D17 off",
+                 "300 N.m, not told", "300 N.m, told", "200 N.m, not told, D17 off",
+                 "200 N.m, not told", "200 N.m, told"],
+                [[s, c] + [first((s, c, w, 20.0)) for w in weak]
+                 for s in ("case2", "case2_sensors") for c in CONTROLLERS])
     print("\nI-BTSMC through the hydraulic winch of the given limit (actuator.tau_max), max |x1 - "
           "x1d| over [10, 20] s in cm:\n")
-    print("| scenario | limit | not told, D17 off | not told | told | told, D15 off |")
-    print("|---|---|---|---|---|---|")
-    for s in ("case2_hydraulic", "case2_realistic"):
-        for L in (300, 200):
-            cells = [first((s, "IBTSMC", w, 20.0)) for w in winch
-                     if w[0] == f"actuator.tau_max={L}"]
-            print(f"| {s} | {L} N.m | " + " | ".join(cells) + " |")
+    print_table(["scenario", "limit", "not told, D17 off", "not told", "told", "told, D15 off"],
+                [[s, f"{L} N.m"] + [first((s, "IBTSMC", w, 20.0)) for w in winch
+                                    if w[0] == f"actuator.tau_max={L}"]
+                 for s in ("case2_hydraulic", "case2_realistic") for L in (300, 200)])
     print("\nI-BTSMC at 300 N.m, not told / told, at a 5 ms step (Gauss-Seidel) and under a "
           "Jacobi host at 1 ms, max |x1 - x1d| over [10, 20] s in cm:\n")
-    print("| scenario | 5 ms | Jacobi host, 1 ms |")
-    print("|---|---|---|")
-    for c in ("case2", "case2_sensors"):
-        five = " / ".join(first((c, "IBTSMC", w, 20.0, 0.005))
-                          for w in (("plant.tau_max=300",), told))
-        host = " / ".join(first((jac[c], "IBTSMC", w, 20.0)) for w in (("plant.tau_max=300",), told))
-        print(f"| {c} | {five} | {host} |")
+    both = (("plant.tau_max=300",), told)
+    print_table(["scenario", "5 ms", "Jacobi host, 1 ms"],
+                [[c, " / ".join(first((c, "IBTSMC", w, 20.0, 0.005)) for w in both),
+                  " / ".join(first((jac[c], "IBTSMC", w, 20.0)) for w in both)]
+                 for c in ("case2", "case2_sensors")])
     print("\nI-BTSMC, Case 2, ideal sensors, with one lever set: at 300 N.m (told) / at 500 N.m:\n")
-    print("| lever | 300 N.m | 500 N.m |")
-    print("|---|---|---|")
-    for lv in levers:
-        print(f"| `{' '.join(lv)}` | {first(('case2', 'IBTSMC', told + lv, 20.0))} | "
-              f"{first(('case2', 'IBTSMC', lv, 20.0))} |")
-
+    print_table(["lever", "300 N.m", "500 N.m"],
+                [[f"`{' '.join(lv)}`", first(("case2", "IBTSMC", told + lv, 20.0)),
+                  first(("case2", "IBTSMC", lv, 20.0))] for lv in levers])
 
 if __name__ == "__main__":
     main()
