@@ -243,6 +243,11 @@ def test_limit_rule_scales_the_integral_gain_for_a_weaker_winch():
 H = 1e-3
 
 
+def _clip(k, u):
+    """The delivered torque of a plant limited at 150 N.m (its sat)."""
+    return max(-150.0, min(150.0, u))
+
+
 def _limit_loop(torque, steps=60, **overrides):
     """The tuned I-BTSMC on Case 1's plant with a 150 N.m limit (not told: tau_m = 500),
     Gauss-Seidel (the delivered torque of t_k is the command of t_k-1, as the plant's tau_s
@@ -266,8 +271,7 @@ def test_limit_id_finds_a_weaker_winch_from_the_delivered_torque():
     """D17: the delivered torque resting at 150 N.m while the command goes beyond it (the
     initial transient, from 4 ms on) is the winch's limit: the gains are remade as D15 makes
     them for a told 150 N.m (lambda 30 -> 30 * 0.3^2 = 2.7 1/s), once, and said."""
-    clip = lambda k, u: max(-150.0, min(150.0, u))     # the plant's sat at 150 N.m
-    c = _limit_loop(clip)
+    c = _limit_loop(_clip)
     assert c.tau_lim == 150.0
     assert c._chain_gains["lambda"] == pytest.approx(30.0 * 0.09, rel=1e-12)
     assert c._chain_gains["tau_m"] == 150.0
@@ -285,14 +289,14 @@ _HELD = [0.0]
 def _held_torque(k, u):
     """The 150 N.m clip read through a 100 Hz torque sensor: a new sample every 10 steps."""
     if k % 10 == 0:
-        _HELD[0] = max(-150.0, min(150.0, u))
+        _HELD[0] = _clip(k, u)
     return _HELD[0]
 
 
 @pytest.mark.parametrize("what,torque", [
     ("unconnected", lambda k, u: 0.0),
     ("the told limit", lambda k, u: max(-500.0, min(500.0, u))),
-    ("noisy", lambda k, u: max(-150.0, min(150.0, u)) + 1e-3 * math.sin(7.0 * k)),
+    ("noisy", lambda k, u: _clip(k, u) + 1e-3 * math.sin(7.0 * k)),
     ("lagging", None),
     ("held", lambda k, u: _held_torque(k, u)),
 ])
@@ -310,7 +314,7 @@ def test_limit_id_leaves_other_torques_alone(what, torque):
             return state[0]
     c = _limit_loop(torque)
     assert c.tau_lim is None and c._chain_gains["lambda"] == 30.0
-    off = _limit_loop(lambda k, u: max(-150.0, min(150.0, u)), limit_id=False)
+    off = _limit_loop(_clip, limit_id=False)
     assert off.tau_lim is None
 
 
@@ -345,8 +349,7 @@ def test_the_fmu_says_which_limit_it_found(fmu_dir):
 def test_limit_id_raises_a_limit_the_winch_exceeds():
     """A limit found is at least the largest torque delivered: a winch that later delivers
     more than it (by over 5 %) remakes the gains for that."""
-    clip = lambda k, u: max(-150.0, min(150.0, u))
-    more = lambda k, u: clip(k, u) if k < 40 else 200.0
+    more = lambda k, u: _clip(k, u) if k < 40 else 200.0
     c = _limit_loop(more, steps=41)
     assert c.tau_lim == 200.0
     assert c._chain_gains["lambda"] == pytest.approx(30.0 * 0.16, rel=1e-12)
