@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 from fmpy import read_model_description
 from fmpy.fmi1 import FMICallException
-from fmpy.validation import validate_fmu
 
 from cdvsim.fmus.controller import cdv_controller_core as cc
 from cdvsim.master import loop
@@ -18,9 +17,9 @@ STATE = [f"x{i}" for i in range(1, 7)]
 
 
 @pytest.mark.parametrize("kind", KINDS)
-def test_fmu_is_valid_and_declares_feedthrough(fmu_dir, kind):
+def test_fmu_declares_feedthrough(fmu_dir, kind):
+    """(fmpy's validation of every FMU: tests/test_model_description.py)"""
     path = fmu_dir / f"{kind}.fmu"
-    assert validate_fmu(str(path)) == []
     md = read_model_description(str(path))
     deps = {u.variable.name: sorted(d.name for d in u.dependencies) for u in md.outputs}
     feed = sorted(STATE + ["x1d", "x1d_dot", "x1d_ddot"])

@@ -1,4 +1,6 @@
-"""modelDescription.xml of every FMU: units, DefaultExperiment, descriptions (issue 11, item 4)."""
+"""modelDescription.xml of every FMU: units, DefaultExperiment, descriptions (issue 11, item 4);
+fmpy's validation of each FMU of the session's build (the sensor and winch FMUs built alone:
+tests/test_sensors.py, tests/test_hydraulic.py)."""
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET

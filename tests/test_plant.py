@@ -6,7 +6,6 @@ import math
 import numpy as np
 import pytest
 from fmpy.fmi1 import FMICallException
-from fmpy.validation import validate_fmu
 from scipy.integrate import solve_ivp
 
 from cdvsim.fmus.plant import cdv_plant_model as pm
@@ -149,10 +148,6 @@ def test_rk4_matches_solve_ivp(case, t_end, tol):
 
 
 # --- the FMU -------------------------------------------------------------------------------
-
-def test_fmu_is_valid(fmu_dir):
-    assert validate_fmu(str(fmu_dir / "CableDrivenVehicle.fmu")) == []
-
 
 def test_fmu_declares_feedthrough_of_tau_s_only(fmu_dir):
     from fmpy import read_model_description
