@@ -104,9 +104,9 @@ def pytest_configure(config):
     # The embedded LocalClusters of the sweep and robustness tests start their worker
     # processes from a forkserver that imported distributed once (per test process), not by
     # spawning interpreters that import it again for every cluster: Dask's own test suite does
-    # the same. Measured on the Dask tests (tests/test_sweep*.py, test_robustness.py, one
-    # test of test_robust_design.py; single process): 69.4 -> 62.8 s of machine CPU, 56.2 ->
-    # 51.7 s. Only this process's clusters: the CLI and `dask worker` processes the tests start
-    # keep the product's default (spawn), and the tasks reach the workers pickled either way.
+    # the same. The README's test command on fresh clones, before and after, back to back:
+    # 12-17 s less in each of three pairs (docs/cases_bench.md, seventeenth round). Only this
+    # process's clusters: the CLI and `dask worker` processes the tests start keep the
+    # product's default (spawn), and the tasks reach the workers pickled either way.
     import dask
     dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"})
