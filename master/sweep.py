@@ -177,8 +177,12 @@ def connect(scheduler: str | None, workers: int, security=None):
     main = threading.current_thread() is threading.main_thread()
     old = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
     try:
+        # no dashboard; the scheduler's other HTTP routes (health, metrics) on a free port:
+        # with dashboard_address=None they take 8787, and a second sweep on the machine
+        # warned that the port was in use
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               dashboard_address=None, silence_logs=logging.ERROR)
+                               dashboard_address=":0", scheduler_kwargs={"dashboard": False},
+                               silence_logs=logging.ERROR)
     finally:
         if main:
             signal.signal(signal.SIGINT, old)

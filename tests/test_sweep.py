@@ -123,9 +123,29 @@ def test_sweep_sends_the_same_work_to_an_existing_scheduler(short_case1, tmp_pat
     args = ["sweep", str(short_case1), "--samples", "3", "--seed", "5", "--controller", "IBC",
             "--no-plots"]
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None) as cluster:
+                      dashboard_address=":0", scheduler_kwargs={"dashboard": False}) as cluster:
         assert cli.main(args + ["--scheduler", cluster.scheduler_address,
                                 "--out", str(tmp_path / "remote")]) == 0
     assert cli.main(args + ["--workers", "1", "--out", str(tmp_path / "local")]) == 0
     assert ((tmp_path / "remote" / "summary.csv").read_bytes()
             == (tmp_path / "local" / "summary.csv").read_bytes())
+
+
+def test_two_embedded_clusters_at_once_do_not_warn():
+    """Two sweeps on one machine: each embedded cluster's scheduler serves its HTTP routes on
+    a port of its own, without a dashboard (with dashboard_address=None both took 8787 and
+    the second warned "Port 8787 is already in use")."""
+    import warnings
+
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        first = sweep.connect(None, 0)
+        second = sweep.connect(None, 0)
+        try:
+            ports = {c.scheduler.http_server.port for _, c in (first, second)}
+        finally:
+            for client, cluster in (second, first):
+                client.close()
+                cluster.close()
+    assert len(ports) == 2 and 8787 not in ports
+    assert not [w for w in seen if "already in use" in str(w.message)]
