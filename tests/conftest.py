@@ -108,5 +108,8 @@ def pytest_configure(config):
     # 12-17 s less in each of three pairs (docs/cases_bench.md, seventeenth round). Only this
     # process's clusters: the CLI and `dask worker` processes the tests start keep the
     # product's default (spawn), and the tasks reach the workers pickled either way.
+    import multiprocessing
+
     import dask
-    dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"})
+    if "forkserver" in multiprocessing.get_all_start_methods():   # not on Windows
+        dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"})
