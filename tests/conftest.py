@@ -104,8 +104,8 @@ def pytest_configure(config):
     # The embedded LocalClusters of the sweep and robustness tests start their worker
     # processes from a forkserver that imported distributed once (per test process), not by
     # spawning interpreters that import it again for every cluster: Dask's own test suite does
-    # the same. The README's test command on fresh clones, before and after, back to back:
-    # 12-17 s less in each of three pairs (docs/cases_bench.md, seventeenth round). Only this
+    # the same. The whole suite, alternating runs before and after: 3-5 s of wall and 7-22 s
+    # of machine CPU less per run (docs/cases_bench.md, seventeenth round). Only this
     # process's clusters: the CLI and `dask worker` processes the tests start keep the
     # product's default (spawn), and the tasks reach the workers pickled either way.
     import multiprocessing
