@@ -137,14 +137,15 @@ def test_two_embedded_clusters_at_once_do_not_warn():
     the second warned "Port 8787 is already in use")."""
     import warnings
 
+    opened = []
     with warnings.catch_warnings(record=True) as seen:
         warnings.simplefilter("always")
-        first = sweep.connect(None, 0)
-        second = sweep.connect(None, 0)
         try:
-            ports = {c.scheduler.http_server.port for _, c in (first, second)}
+            for _ in range(2):
+                opened.append(sweep.connect(None, 0))
+            ports = {cluster.scheduler.http_server.port for _, cluster in opened}
         finally:
-            for client, cluster in (second, first):
+            for client, cluster in reversed(opened):
                 client.close()
                 cluster.close()
     assert len(ports) == 2 and 8787 not in ports
