@@ -240,9 +240,6 @@ def test_limit_rule_scales_the_integral_gain_for_a_weaker_winch():
     assert cc.limit_scaled(dict(v, tau_m=300.0, act_bw=24.8))["lambda"] == v["lambda"]
 
 
-H = 1e-3
-
-
 def _clip(k, u):
     """The delivered torque of a plant limited at 150 N.m (its sat)."""
     return max(-150.0, min(150.0, u))

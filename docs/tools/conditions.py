@@ -79,10 +79,10 @@ def main(argv=None) -> None:
     tmp = tempfile.mkdtemp()
     jac = {c: str(jacobi_copy(c, Path(tmp))) for c in ("case2", "case2_sensors")}
     told = ("plant.tau_max=300", "controller.tau_m=300")
-    host_jobs = ([(c, "IBTSMC", w, 20.0, 0.005) for c in ("case2", "case2_sensors")
-                  for w in (("plant.tau_max=300",), told)]
+    both = (("plant.tau_max=300",), told)   # 300 N.m not told / told
+    host_jobs = ([(c, "IBTSMC", w, 20.0, 0.005) for c in ("case2", "case2_sensors") for w in both]
                  + [(jac[c], "IBTSMC", w, 20.0) for c in ("case2", "case2_sensors")
-                    for w in (("plant.tau_max=300",), told)])
+                    for w in both])
     levers = [("controller.clamp_integral=true",), ("controller.lambda=10",),
               ("controller.act_bw=40",), ("controller.aw_start=true",),
               ("controller.est_jump_lambda=1",)]
@@ -113,7 +113,6 @@ def main(argv=None) -> None:
                  for s in ("case2_hydraulic", "case2_realistic") for L in (300, 200)])
     print("\nI-BTSMC at 300 N.m, not told / told, at a 5 ms step (Gauss-Seidel) and under a "
           "Jacobi host at 1 ms, max |x1 - x1d| over [10, 20] s in cm:\n")
-    both = (("plant.tau_max=300",), told)
     print_table(["scenario", "5 ms", "Jacobi host, 1 ms"],
                 [[c, " / ".join(first((c, "IBTSMC", w, 20.0, 0.005)) for w in both),
                   " / ".join(first((jac[c], "IBTSMC", w, 20.0)) for w in both)]
