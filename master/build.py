@@ -229,6 +229,14 @@ def _normalise(fmu: Path, loader: bytes | None = None, platform: str = "linux64"
     guid = uuid.UUID(bytes=digest.digest()[:16], version=4)
     md = re.sub(token, lambda m: f'{m.group(1)}="{{{guid}}}"', md, count=1)
     entries["modelDescription.xml"] = md.encode("utf-8")
+    write_zip(fmu, entries)
+
+
+def write_zip(path: Path, entries: dict[str, bytes]) -> None:
+    """Write the archive `path` (name -> bytes) so that its bytes depend on the entries only
+    (sorted names, a fixed date, fixed permissions), in place of any old one at once: written
+    beside it, then renamed (an interrupted write leaves the old archive). The FMUs and the
+    `cdvsim export` packages."""
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
         for name in sorted(entries):
@@ -236,9 +244,9 @@ def _normalise(fmu: Path, loader: bytes | None = None, platform: str = "linux64"
             info.compress_type = zipfile.ZIP_DEFLATED
             info.external_attr = 0o644 << 16
             zf.writestr(info, entries[name])
-    tmp = fmu.with_suffix(".fmu.tmp")
+    tmp = path.with_name(f".{path.name}.part")
     tmp.write_bytes(buf.getvalue())
-    tmp.replace(fmu)
+    tmp.replace(path)
 
 
 def build_fmu(name: str, out_dir: Path, fmi_version: int = 2, loader: bool | None = None) -> Path:

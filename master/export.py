@@ -33,7 +33,6 @@ from __future__ import annotations
 import csv
 import io
 import shutil
-import zipfile
 from pathlib import Path
 from xml.dom import minidom
 from xml.etree.ElementTree import Element, SubElement, tostring
@@ -137,14 +136,8 @@ def ssp_archive(prep, path: Path) -> Path:
     entries = {"SystemStructure.ssd": ssd_xml(prep, fmu_dir="resources").encode()}
     for fmu in dict.fromkeys(prep.fmus.values()):
         entries[f"resources/{Path(fmu).name}"] = Path(fmu).read_bytes()
-    tmp = path.with_name(f".{path.name}.part")
-    with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as zf:
-        for name in sorted(entries):
-            info = zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_DEFLATED
-            info.external_attr = 0o644 << 16
-            zf.writestr(info, entries[name])
-    tmp.replace(path)
+    from .build import write_zip
+    write_zip(path, entries)
     return path
 
 

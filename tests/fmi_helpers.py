@@ -4,7 +4,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import pytest
 from fmpy import extract, read_model_description
+from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
 from fmpy.fmi2 import calloc, free
@@ -72,3 +74,20 @@ def open_fmu(path: Path, instance: str = "inst", start: dict | None = None,
         f.set(**(start or {}))
         slave.exitInitializationMode()
     return f
+
+
+def rejection_log(path: Path, name: str, value, statuses=(4,)) -> str:
+    """Set parameter `name` = value between enterInitializationMode and
+    exitInitializationMode of a fresh instance of the FMU at `path`; assert that
+    exitInitializationMode fails with one of `statuses` (pythonfmu 0.7.0 maps a Python
+    exception to fmi2Fatal, 4; 3 is fmi2Error) and return the instance's log, for the caller's
+    check that it names the parameter. The instance is not freed (no call after fmi2Fatal)."""
+    f = open_fmu(path, initialize=False, instance=f"bad_{name}")
+    f.slave.setupExperiment(startTime=0.0)
+    f.slave.enterInitializationMode()
+    f.set(**{name: value})
+    with pytest.raises(FMICallException) as err:
+        f.slave.exitInitializationMode()
+    assert any(f"status {s}" in str(err.value) for s in statuses), str(err.value)
+    f.close(fatal=True)
+    return f.messages()

@@ -10,7 +10,7 @@ from fmpy.fmi1 import FMICallException
 
 from cdvsim.fmus.controller import cdv_controller_core as cc
 from cdvsim.master import loop
-from fmi_helpers import open_fmu
+from fmi_helpers import open_fmu, rejection_log
 
 KINDS = ("IBTSMC", "ABTSMC", "IBC")
 STATE = [f"x{i}" for i in range(1, 7)]
@@ -113,15 +113,7 @@ def test_fmu_external_reference_and_preset(fmu_dir):
     ("est_jump_q", 0.5, "parameter est_jump_q"),
 ])
 def test_fmu_rejects_bad_parameters(fmu_dir, name, value, text):
-    f = open_fmu(fmu_dir / "IBTSMC.fmu", initialize=False, instance=f"bad_{name}")
-    f.slave.setupExperiment(startTime=0.0)
-    f.slave.enterInitializationMode()
-    f.set(**{name: value})
-    with pytest.raises(FMICallException) as err:
-        f.slave.exitInitializationMode()
-    assert "status 3" in str(err.value) or "status 4" in str(err.value)  # error or fatal
-    assert text in f.messages()
-    f.close(fatal=True)
+    assert text in rejection_log(fmu_dir / "IBTSMC.fmu", name, value, statuses=(3, 4))
 
 
 def test_fmu_rejects_non_finite_input(fmu_dir):

@@ -14,7 +14,7 @@ from scipy.integrate import solve_ivp
 from cdvsim.fmus.hydraulic import cdv_hydraulic_model as hm
 from cdvsim.fmus.hydraulic import measure_hydraulic
 from cdvsim.master import build
-from fmi_helpers import open_fmu
+from fmi_helpers import open_fmu, rejection_log
 
 P = hm.HydraulicParams()
 DT = 1e-3  # communication step of these tests, s
@@ -252,15 +252,7 @@ def test_limit_above_the_supply_is_rejected():
 @pytest.mark.parametrize("name,value", [("D_m", -1.0), ("tau_max", 700.0), ("x_dz", 1.0),
                                         ("h_internal", float("nan"))])
 def test_fmu_rejects_bad_parameters(winch_fmu, name, value):
-    f = open_fmu(winch_fmu, initialize=False, instance=f"bad_{name}")
-    f.slave.setupExperiment(startTime=0.0)
-    f.slave.enterInitializationMode()
-    f.set(**{name: value})
-    with pytest.raises(FMICallException) as err:
-        f.slave.exitInitializationMode()
-    assert "status 4" in str(err.value)  # pythonfmu 0.7.0: fmi2Fatal
-    assert f"parameter {name}" in f.messages()
-    f.close(fatal=True)
+    assert f"parameter {name}" in rejection_log(winch_fmu, name, value)
 
 
 # --- the FMU --------------------------------------------------------------------------------------

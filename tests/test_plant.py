@@ -9,7 +9,7 @@ from fmpy.fmi1 import FMICallException
 from scipy.integrate import solve_ivp
 
 from cdvsim.fmus.plant import cdv_plant_model as pm
-from fmi_helpers import open_fmu
+from fmi_helpers import open_fmu, rejection_log
 
 P = pm.PlantParams()
 H = 0.01  # communication step of these tests, s (10 internal RK4 steps of 1 ms)
@@ -202,16 +202,8 @@ def test_fmu_initial_states_and_saturation(fmu_dir):
     ("disturbance_scale", -1.0), ("T0", -1.0), ("c_wheel", -0.1), ("c_winch", float("nan")),
 ])
 def test_fmu_rejects_bad_parameters(fmu_dir, name, value):
-    f = open_fmu(fmu_dir / "CableDrivenVehicle.fmu", initialize=False, instance=f"bad_{name}")
-    f.slave.setupExperiment(startTime=0.0)
-    f.slave.enterInitializationMode()
-    f.set(**{name: value})
-    with pytest.raises(FMICallException) as err:
-        f.slave.exitInitializationMode()
     # pythonfmu 0.7.0 maps the Python exception to fmi2Fatal (there is no fmi2Error from Python)
-    assert "status 4" in str(err.value)
-    assert f"parameter {name}" in f.messages()
-    f.close(fatal=True)
+    assert f"parameter {name}" in rejection_log(fmu_dir / "CableDrivenVehicle.fmu", name, value)
 
 
 def test_fmu_rejects_uncertainty_case(fmu_dir):

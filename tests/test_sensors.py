@@ -11,7 +11,7 @@ from fmpy.validation import validate_fmu
 
 from cdvsim.fmus.sensors import cdv_sensors_model as sm
 from cdvsim.master import build
-from fmi_helpers import open_fmu
+from fmi_helpers import open_fmu, rejection_log
 
 H = 1e-3  # communication step of these tests (= the FMU's default h_comm), s
 X = [f"x{i}" for i in range(1, 7)]
@@ -211,15 +211,8 @@ def test_simulate_fmu_defaults(sensors_fmu):
     ("bias1", float("nan"), "not a finite"), ("h_comm", 0.0, "must be a finite number > 0"),
 ])
 def test_fmu_rejects_bad_parameters(sensors_fmu, name, value, why):
-    f = open_fmu(sensors_fmu, initialize=False, instance=f"bad_{name}")
-    f.slave.setupExperiment(startTime=0.0)
-    f.slave.enterInitializationMode()
-    f.set(**{name: value})
-    with pytest.raises(FMICallException) as err:
-        f.slave.exitInitializationMode()
-    assert "status 4" in str(err.value)  # pythonfmu 0.7.0: fmi2Fatal
-    assert f"parameter {name} = " in f.messages() and why in f.messages()
-    f.close(fatal=True)
+    log = rejection_log(sensors_fmu, name, value)
+    assert f"parameter {name} = " in log and why in log
 
 
 @pytest.mark.parametrize("t,dt,why", [(0.0, 1.5e-3, "not a whole multiple of h_comm"),
