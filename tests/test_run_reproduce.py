@@ -87,3 +87,9 @@ def test_steady_breakdown_tool_runs(capsys):
     assert set(out) >= {"step", "compiled chain", "compiled prediction", "compiled plant RK4 step"}
     assert all(v > 0.0 for v in out.values()), [k for k, v in out.items() if not v > 0.0]
     assert all(getattr(cls, name).__qualname__.endswith(name) for cls, name, _ in mod.METHODS)
+    # --budget (the note's 2 x budget): every loop measured, the budget what 2 x the floor
+    # leaves after the FMI path
+    b = mod.budget("IBTSMC", repeat=1, steps=20)
+    assert all(b[k] > 0.0 for k in ("floor", "fmu loop", "in process")), b
+    assert b["in-process budget of 2 x floor"] == pytest.approx(
+        2.0 * b["floor"] - (b["fmu loop"] - b["in process"]))

@@ -9,6 +9,14 @@ timed alone on the inputs of the last step (the best of 5 timeit repeats).
 
     python docs/tools/steady_breakdown.py [--controller IBTSMC] [--warmup 3000] [--steps 6000]
     python docs/tools/steady_breakdown.py --plain     # the whole step alone, no wrappers
+    python docs/tools/steady_breakdown.py --budget    # what 2 x the floor leaves the models
+
+`--budget`: in one run, alternating, `--repeat` times over the first 5 s of Case 1 (bench's
+plain loop): the floor (cdvsim bench's two trivial FMUs), the plant + controller FMUs in the
+same loop, and the same slave classes stepped in process in the same order (no FMI). The FMI
+path's own cost is the FMU loop less the in-process loop; the floor includes the trivial
+models' Python (a few us), so the in-process budget below is an upper bound: 2 x floor less
+the FMI path is what plant, estimator and controller together may cost in process.
 
 Instructions per step, which do not depend on the load of a shared machine (an A/B of two
 trees that times cannot resolve): the steps alone under callgrind, Collected / steps,
@@ -152,6 +160,35 @@ def breakdown(controller: str = "IBTSMC", warmup: int = 3000, steps: int = 6000,
     return out
 
 
+def budget(controller: str = "IBTSMC", repeat: int = 3, steps: int = 5000,
+           h: float = 1e-3) -> dict:
+    """Medians (us per step) of the floor, the FMU loop and the in-process loop over the first
+    `steps` steps, measured alternately, and the in-process budget of the 2 x goal."""
+    import statistics
+    import tempfile
+    from pathlib import Path
+
+    from cdvsim.master import bench
+
+    fmus, conns, sv = bench.scenario_pair("case1", controller, pair=True)
+    samples = {"floor": [], "fmu loop": [], "in process": []}
+    with tempfile.TemporaryDirectory(prefix="cdvsim_floor_") as tmp:
+        floor = bench.floor_pair(Path(tmp))
+        for _ in range(repeat):
+            samples["floor"].append(bench.plain_loop(floor, bench.PAIR_CONNECTIONS, {}, steps,
+                                                     algorithm="jacobi"))
+            samples["fmu loop"].append(bench.plain_loop(fmus, conns, sv, steps, h))
+            _, _, run = steady_pair(controller, 0, h)
+            t0 = time.perf_counter()
+            run(steps)
+            samples["in process"].append((time.perf_counter() - t0) / steps)
+    out = {k: 1e6 * statistics.median(v) for k, v in samples.items()}
+    out["fmi path"] = out["fmu loop"] - out["in process"]
+    out["ratio"] = out["fmu loop"] / out["floor"]
+    out["in-process budget of 2 x floor"] = bench.GOAL_PLAIN * out["floor"] - out["fmi path"]
+    return out
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--controller", default="IBTSMC")
@@ -164,7 +201,15 @@ def main(argv=None) -> None:
     ap.add_argument("--plain", action="store_true",
                     help="only the whole step, without the wrappers: the median over 7 blocks "
                     "of --steps / 3 steps, in us")
+    ap.add_argument("--budget", action="store_true",
+                    help="the floor, the FMU loop and the in-process loop, alternating, and "
+                    "what 2 x the floor leaves the models in process (see the docstring)")
+    ap.add_argument("--repeat", type=int, default=3, help="--budget: repeats (median)")
     a = ap.parse_args(argv)
+    if a.budget:
+        for label, v in budget(a.controller, a.repeat).items():
+            print(f"| {label} | {v:.2f} |")
+        return
     if a.plain:
         _, _, run = steady_pair(a.controller, a.warmup)
         n = max(1, a.steps // 3)
