@@ -205,51 +205,108 @@ def _series(summ: dict):
     return Series(summ["label"] if summ["label"] in CONTROLLERS else summ["label"], cols, t, data)
 
 
-def figures(out: Path, results: dict[str, dict], cases=CASES) -> list[Path]:
-    from . import plots
-    paths = []
-    tension_runs, tension_titles = [], []
-    for case in cases:
-        f = FIGS.get(case, FIGS["case1"])
-        runs = [s for s in (_series(results[f"{case}/{c}"]) for c in CONTROLLERS
-                            if f"{case}/{c}" in results) if s is not None]
-        summs = [results[f"{case}/{c}"] for c in CONTROLLERS if f"{case}/{c}" in results
-                 and results[f"{case}/{c}"].get("errors")]
-        if not runs:
-            continue
-        w = next((s["window"] for s in summs if s.get("window")), [10.0, 20.0])
-        title = "Case 1" if case == "case1" else ("Case 2" if case == "case2" else case)
-        zoom = (w[0], min(w[0] + 0.5, w[1]))
+def _case_runs(results: dict[str, dict], case: str) -> tuple[list, list]:
+    """(the case's recorded runs as Series, in CONTROLLERS order; their summaries with
+    metrics)."""
+    runs = [s for s in (_series(results[f"{case}/{c}"]) for c in CONTROLLERS
+                        if f"{case}/{c}" in results) if s is not None]
+    summs = [results[f"{case}/{c}"] for c in CONTROLLERS if f"{case}/{c}" in results
+             and results[f"{case}/{c}"].get("errors")]
+    return runs, summs
 
-        def name(n, what):
-            return out / f"fig{n:02d}_{case}_{what}.png"
-        plots.tracking(runs, name(f[0], "tracking"), f"{title}: tracking (Fig. {f[0]})", zoom)
-        plots.errors(runs, name(f[1], "errors_z1-z3"), f"{title}: tracking errors z1-z3 "
-                     f"(Fig. {f[1]})", (1, 2, 3), zoom=tuple(w))
-        plots.errors(runs, name(f[2], "errors_z4-z6"), f"{title}: tracking errors z4-z6 "
-                     f"(Fig. {f[2]})", (4, 5, 6), zoom=tuple(w))
-        ok = [s for s in summs if s.get("status") == "ok"] or summs
-        plots.bars(ok, name(f[3], "steady_state_z1-z3"), f"{title}: steady state z1-z3 "
-                   f"(Fig. {f[3]})", (1, 2, 3))
-        plots.bars(ok, name(f[4], "steady_state_z4-z6"), f"{title}: steady state z4-z6 "
-                   f"(Fig. {f[4]})", (4, 5, 6))
-        ib = next((r for r in runs if r.label == "IBTSMC"), runs[0])
-        plots.estimation(ib, name(f[5], "estimation"), f"{title}: disturbance estimation, "
-                         f"{ib.name} (Fig. {f[5]})")
-        tau_max = next((s.get("tau_max") for s in summs if s.get("tau_max")), None)
-        no_aw = _series(results[f"{case}/{NO_AW}"]) if f"{case}/{NO_AW}" in results else None
-        inputs = [ib] + ([no_aw] if no_aw is not None else [])
-        plots.control_input(inputs, name(f[6], "input"), f"{title}: control input (Fig. {f[6]})",
-                            tau_max, labels=["I-BTSMC with compensator",
-                                             "I-BTSMC without compensator"][:len(inputs)],
-                            zoom=(float(ib.t[0]), float(min(ib.t[0] + 2.0, ib.t[-1]))))
-        paths += sorted(out.glob(f"fig*_{case}_*.png"))
-        tension_runs.append(ib)
-        tension_titles.append(f"{title}: cable tensions, {ib.name}")
-    if tension_runs:
-        plots.tensions(tension_runs, out / "fig20_tensions.png", tension_titles)
-        paths.append(out / "fig20_tensions.png")
-    return paths
+
+def _main_run(runs: list):
+    """The run the single-controller figures show: I-BTSMC's, else the first."""
+    return next((r for r in runs if r.label == "IBTSMC"), runs[0])
+
+
+def _title(case: str) -> str:
+    return "Case 1" if case == "case1" else ("Case 2" if case == "case2" else case)
+
+
+def case_figures(out: Path, results: dict[str, dict], case: str) -> list[Path]:
+    """Figs. 6-12 (Case 1) or 13-19 (Case 2) of `case` from its runs' results.csv."""
+    from . import plots
+    f = FIGS.get(case, FIGS["case1"])
+    runs, summs = _case_runs(results, case)
+    if not runs:
+        return []
+    w = next((s["window"] for s in summs if s.get("window")), [10.0, 20.0])
+    title = _title(case)
+    zoom = (w[0], min(w[0] + 0.5, w[1]))
+
+    def name(n, what):
+        return out / f"fig{n:02d}_{case}_{what}.png"
+    plots.tracking(runs, name(f[0], "tracking"), f"{title}: tracking (Fig. {f[0]})", zoom)
+    plots.errors(runs, name(f[1], "errors_z1-z3"), f"{title}: tracking errors z1-z3 "
+                 f"(Fig. {f[1]})", (1, 2, 3), zoom=tuple(w))
+    plots.errors(runs, name(f[2], "errors_z4-z6"), f"{title}: tracking errors z4-z6 "
+                 f"(Fig. {f[2]})", (4, 5, 6), zoom=tuple(w))
+    ok = [s for s in summs if s.get("status") == "ok"] or summs
+    plots.bars(ok, name(f[3], "steady_state_z1-z3"), f"{title}: steady state z1-z3 "
+               f"(Fig. {f[3]})", (1, 2, 3))
+    plots.bars(ok, name(f[4], "steady_state_z4-z6"), f"{title}: steady state z4-z6 "
+               f"(Fig. {f[4]})", (4, 5, 6))
+    ib = _main_run(runs)
+    plots.estimation(ib, name(f[5], "estimation"), f"{title}: disturbance estimation, "
+                     f"{ib.name} (Fig. {f[5]})")
+    tau_max = next((s.get("tau_max") for s in summs if s.get("tau_max")), None)
+    no_aw = _series(results[f"{case}/{NO_AW}"]) if f"{case}/{NO_AW}" in results else None
+    inputs = [ib] + ([no_aw] if no_aw is not None else [])
+    plots.control_input(inputs, name(f[6], "input"), f"{title}: control input (Fig. {f[6]})",
+                        tau_max, labels=["I-BTSMC with compensator",
+                                         "I-BTSMC without compensator"][:len(inputs)],
+                        zoom=(float(ib.t[0]), float(min(ib.t[0] + 2.0, ib.t[-1]))))
+    return sorted(out.glob(f"fig*_{case}_*.png"))
+
+
+def tension_figure(out: Path, results: dict[str, dict], cases=CASES) -> list[Path]:
+    """Fig. 20: the cable tensions of each case's main run."""
+    from . import plots
+    runs, titles = [], []
+    for case in cases:
+        # (only the main run's results.csv is read, when it is there)
+        ib = _series(results[f"{case}/IBTSMC"]) if f"{case}/IBTSMC" in results else None
+        if ib is None:
+            case_runs, _ = _case_runs(results, case)
+            ib = _main_run(case_runs) if case_runs else None
+        if ib is not None:
+            runs.append(ib)
+            titles.append(f"{_title(case)}: cable tensions, {ib.name}")
+    if not runs:
+        return []
+    plots.tensions(runs, out / "fig20_tensions.png", titles)
+    return [out / "fig20_tensions.png"]
+
+
+def _draw(job: tuple) -> list[Path]:
+    fn, args = job
+    return fn(*args)
+
+
+def _drawing_worker() -> None:
+    """In a figure process: the parent decides what a stop does (it ends the pool): a forked
+    child would otherwise run the parent's stop handler when the pool ends it."""
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def figures(out: Path, results: dict[str, dict], cases=CASES, jobs: int = 1) -> list[Path]:
+    """Every figure (each case's, then Fig. 20); with jobs > 1 drawn in that many processes
+    (forked from this one where the platform forks safely, so that matplotlib is imported
+    once): the figures are independent, each reads its runs' results.csv."""
+    drawn = [(case_figures, (out, results, c)) for c in cases]
+    drawn.append((tension_figure, (out, results, cases)))
+    if jobs > 1:
+        from . import plots
+        plots.pyplot()   # (imported before the fork: the children inherit it)
+        ctx = mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
+        with ctx.Pool(processes=min(jobs, len(drawn)), initializer=_drawing_worker) as pool:
+            lists = pool.map(_draw, drawn, chunksize=1)
+    else:
+        lists = [_draw(job) for job in drawn]
+    return [p for paths in lists for p in paths]
 
 
 def _aw_effect(a: dict, b: dict) -> str:
@@ -381,11 +438,19 @@ def _cmd_reproduce(args) -> int:
                   f"listed in {out / 'summary.json'}); run the command again for all of them",
                   file=sys.stderr)
             return stop.exit_status
-    sys.stderr.write("drawing figures ...\n")
-    figures(out, results)
-    wall = time.perf_counter() - t0
-    report(out, results, args.preset, args.mode, wall)
-    metrics.write_json(out / "summary.json", {k: results[k] for k in sorted(results)})
+        metrics.write_json(out / "summary.json", {k: results[k] for k in sorted(results)})
+        sys.stderr.write("drawing figures ...\n")
+        try:
+            figures(out, results, jobs=jobs)
+            wall = time.perf_counter() - t0
+            report(out, results, args.preset, args.mode, wall)
+        except Interrupted as stop:
+            guard.stop()
+            print(f"cdvsim reproduce: interrupted by {stop.name} while drawing the figures: "
+                  f"all {len(results)} runs finished and kept (listed in {out / 'summary.json'}); "
+                  f"the figures and report.md are incomplete; run the command again for them",
+                  file=sys.stderr)
+            return stop.exit_status
     failed = [k for k, r in results.items() if r.get("status") != "ok"]
     print(f"{out / 'report.md'}: {len(results) - len(failed)}/{len(results)} runs ok, "
           f"{wall:.0f} s")

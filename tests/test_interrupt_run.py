@@ -52,3 +52,36 @@ def test_reproduce_interrupted_keeps_the_finished_runs(tmp_path, monkeypatch, ca
         assert (out / key / "results.csv").is_file() and (out / key / "metrics.json").is_file()
     assert not (out / "case1" / "IBC" / "metrics.json").exists()
     assert not (out / "report.md").exists()
+
+
+def test_reproduce_interrupted_while_drawing_keeps_the_runs(tmp_path, monkeypatch, capsys):
+    """A stop while the figure processes draw (--jobs 2: a pool forked from the command) ends
+    them, keeps every run and summary.json, says so, and leaves no process behind."""
+    import threading
+
+    from cdvsim.master import plots
+    run_all, pyplot, me = reproduce.run_all, plots.pyplot, os.getpid()
+    # the runs in this process (cheaper), the figures in two
+    monkeypatch.setattr(reproduce, "run_all", lambda tasks, jobs, *a, **k: run_all(tasks, 1, *a, **k))
+    children = []
+
+    def pyplot_then_stop():
+        plt = pyplot()
+        if os.getpid() == me and not children:   # the command, just before it forks
+            children.append(threading.Timer(0.2, os.kill, (me, signal.SIGTERM)))
+            children[0].start()
+        return plt
+    monkeypatch.setattr(plots, "pyplot", pyplot_then_stop)
+    out = tmp_path / "rep"
+    rc = cli.main(["reproduce", "--out", str(out), "--stop-time", "0.05", "--jobs", "2"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 143, err
+    assert err[-1].startswith("cdvsim reproduce: interrupted by SIGTERM while drawing the "
+                              "figures: all 8 runs finished and kept"), err[-1]
+    assert "Traceback" not in "\n".join(err)
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(summary) == 8 and all(s["status"] == "ok" for s in summary.values())
+    assert not (out / "report.md").exists()
+    assert not (out / "fig20_tensions.png").exists()
+    import multiprocessing
+    assert not multiprocessing.active_children()

@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from cdvsim.master import build, cli
+from cdvsim.master import build, cli, reproduce
 
 needs_controllers = pytest.mark.skipif(
     not all(c in build.FMU_SOURCES for c in ("IBTSMC", "ABTSMC", "IBC")),
@@ -33,6 +33,12 @@ def test_reproduce_short_horizon_in_parallel(tmp_path, capsys):
     m = json.loads((out / "case1" / "IBTSMC" / "metrics.json").read_text())
     assert format(m["errors"]["z1"]["mean_abs"], ".3g") in report
     assert "cdvsim run" in report and "anti_windup=false" in report
+    # the figures were drawn in two forked processes (--jobs 2); drawn here, in this process,
+    # Fig. 20 (both cases' runs) has the same bytes
+    results = json.loads((out / "summary.json").read_text())
+    again = reproduce.tension_figure(tmp_path / "again", results)
+    assert [p.name for p in again] == ["fig20_tensions.png"]
+    assert again[0].read_bytes() == (out / "fig20_tensions.png").read_bytes()
 
 
 @needs_controllers
