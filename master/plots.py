@@ -5,6 +5,8 @@ All figures are written atomically as PNG (a temporary file, then renamed).
 from __future__ import annotations
 
 import io
+import multiprocessing as mp
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -60,6 +62,34 @@ def save(fig, path: Path) -> None:
     fig.savefig(buf, format="png", dpi=110)
     pyplot().close(fig)
     atomic_write(Path(path), buf.getvalue())
+
+
+def _draw(job: tuple):
+    fn, args, kwargs = job
+    return fn(*args, **kwargs)
+
+
+def _drawing_worker() -> None:
+    """In a figure process: the parent decides what a stop does (it ends the pool, or, in
+    `cdvsim run`'s shielded writing, waits for it): a forked child would otherwise run the
+    parent's stop handler."""
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def draw(jobs: Sequence[tuple], processes: int = 1) -> list:
+    """Call every job (fn, args, kwargs), each drawing and saving its own figures, and return
+    their results in order. With processes > 1 in that many processes, forked from this one
+    where the platform forks safely (Linux; spawned elsewhere), so that matplotlib is imported
+    once: the figures are independent, and each job's arguments are pickled to it."""
+    # (a daemonic process, e.g. a multiprocessing pool's worker, may not start processes)
+    if processes > 1 and len(jobs) > 1 and not mp.current_process().daemon:
+        pyplot()   # (imported before the fork: the children inherit it)
+        ctx = mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
+        with ctx.Pool(processes=min(processes, len(jobs)), initializer=_drawing_worker) as pool:
+            return pool.map(_draw, jobs, chunksize=1)
+    return [_draw(job) for job in jobs]
 
 
 def _reference(s: Series) -> np.ndarray | None:
@@ -220,28 +250,33 @@ def tensions(runs: Sequence[Series], path: Path, titles: Sequence[str]) -> None:
     save(fig, path)
 
 
-def run_figures(out: Path, summ: dict, columns, times, rows, tau_max) -> list[Path]:
-    """The figures of one run: tracking, errors, estimation, input, tensions."""
+def run_figures(out: Path, summ: dict, columns, times, rows, tau_max,
+                processes: int = 1) -> list[Path]:
+    """The figures of one run: tracking, errors, estimation, input, tensions (`draw`: with
+    processes > 1 in that many processes, the six-panel errors figure first)."""
     s = Series.of(summ.get("controller") or "run", columns, times, rows)
     name = f"{summ['scenario']} {LABELS.get(summ.get('controller'), summ.get('controller') or '')}" \
            f" ({summ.get('preset')}, {summ['mode']})"
     w = summ["window"]
     out = Path(out)
-    paths = []
-    if s.has("plant.x1"):
-        tracking([s], out / "tracking.png", f"tracking, {name}", (w[0], min(w[0] + 0.5, w[1])))
-        paths.append(out / "tracking.png")
+    jobs, paths = [], []
     if any(s.has(f"controller.z{i}") for i in range(1, 7)):
-        errors([s], out / "errors.png", f"tracking errors, {name}", range(1, 7), zoom=tuple(w))
-        paths.append(out / "errors.png")
+        jobs.append((errors, ([s], out / "errors.png", f"tracking errors, {name}", range(1, 7)),
+                     {"zoom": tuple(w)}))
+    if s.has("plant.x1"):
+        jobs.append((tracking, ([s], out / "tracking.png", f"tracking, {name}",
+                                (w[0], min(w[0] + 0.5, w[1]))), {}))
     if s.has("controller.d2_hat"):
-        estimation(s, out / "estimation.png", f"disturbance estimation, {name}")
-        paths.append(out / "estimation.png")
+        jobs.append((estimation, (s, out / "estimation.png", f"disturbance estimation, {name}"),
+                     {}))
     if s.has("controller.u"):
-        control_input([s], out / "input.png", f"control input, {name}", tau_max,
-                      zoom=(times[0], min(times[0] + 2.0, times[-1])) if len(times) > 1 else None)
-        paths.append(out / "input.png")
+        jobs.append((control_input, ([s], out / "input.png", f"control input, {name}", tau_max),
+                     {"zoom": (times[0], min(times[0] + 2.0, times[-1])) if len(times) > 1
+                      else None}))
     if s.has("plant.F1"):
-        tensions([s], out / "tensions.png", [f"cable tensions, {name}"])
-        paths.append(out / "tensions.png")
+        jobs.append((tensions, ([s], out / "tensions.png", [f"cable tensions, {name}"]), {}))
+    draw(jobs, processes)
+    for fig in ("tracking", "errors", "estimation", "input", "tensions"):
+        if any(job[1][1] == out / f"{fig}.png" for job in jobs):
+            paths.append(out / f"{fig}.png")
     return paths

@@ -279,34 +279,13 @@ def tension_figure(out: Path, results: dict[str, dict], cases=CASES) -> list[Pat
     return [out / "fig20_tensions.png"]
 
 
-def _draw(job: tuple) -> list[Path]:
-    fn, args = job
-    return fn(*args)
-
-
-def _drawing_worker() -> None:
-    """In a figure process: the parent decides what a stop does (it ends the pool): a forked
-    child would otherwise run the parent's stop handler when the pool ends it."""
-    import signal
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-
-
 def figures(out: Path, results: dict[str, dict], cases=CASES, jobs: int = 1) -> list[Path]:
     """Every figure (each case's, then Fig. 20); with jobs > 1 drawn in that many processes
-    (forked from this one where the platform forks safely, so that matplotlib is imported
-    once): the figures are independent, each reads its runs' results.csv."""
-    drawn = [(case_figures, (out, results, c)) for c in cases]
-    drawn.append((tension_figure, (out, results, cases)))
-    if jobs > 1:
-        from . import plots
-        plots.pyplot()   # (imported before the fork: the children inherit it)
-        ctx = mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
-        with ctx.Pool(processes=min(jobs, len(drawn)), initializer=_drawing_worker) as pool:
-            lists = pool.map(_draw, drawn, chunksize=1)
-    else:
-        lists = [_draw(job) for job in drawn]
-    return [p for paths in lists for p in paths]
+    (plots.draw): each job reads its runs' results.csv."""
+    from . import plots
+    drawn = [(case_figures, (out, results, c), {}) for c in cases]
+    drawn.append((tension_figure, (out, results, cases), {}))
+    return [p for paths in plots.draw(drawn, jobs) for p in paths]
 
 
 def _aw_effect(a: dict, b: dict) -> str:

@@ -7,6 +7,7 @@ metrics.json says "failed"), 2 for bad input. The functions `prepare`, `execute`
 """
 from __future__ import annotations
 
+import os
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -203,8 +204,9 @@ def summary(prep: Prepared, result, mode: str) -> dict:
 
 
 def write_outputs(prep: Prepared, result, out: Path, mode: str, plots: bool = True,
-                  label: str | None = None) -> dict:
-    """results.csv, metrics.json and (optionally) the run's figures in `out`."""
+                  label: str | None = None, processes: int = 1) -> dict:
+    """results.csv, metrics.json and (optionally) the run's figures in `out` (drawn in
+    `processes` processes: plots.draw)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     metrics.write_csv(out / "results.csv", result.columns, result.times, result.rows)
@@ -213,7 +215,7 @@ def write_outputs(prep: Prepared, result, out: Path, mode: str, plots: bool = Tr
         from . import plots as plotting
         try:
             plotting.run_figures(out, summ, result.columns, result.times, result.rows,
-                                 tau_max_of(prep))
+                                 tau_max_of(prep), processes)
         except Exception as err:  # a figure must never hide the run's numbers
             summ["plot_error"] = f"{type(err).__name__}: {err}"
     metrics.write_json(out / "metrics.json", summ)
@@ -299,7 +301,9 @@ def _cmd_run(args) -> int:
                 result.status = "interrupted"
                 t = result.times[-1] if result.times else prep.scenario.start_time
                 result.error = f"interrupted by {signal_name(guard.signum)} at t = {t:.9g} s"
-            summ = write_outputs(prep, result, out, args.mode, plots=not args.no_plots)
+            # (the figures in two processes where there are two cores: about 1 s of 2.5)
+            summ = write_outputs(prep, result, out, args.mode, plots=not args.no_plots,
+                                 processes=min(2, os.cpu_count() or 1))
         if progress.stopped:
             print(f"cdvsim run: {result.error}: partial results in {out} (results.csv, "
                   f"{len(result.times)} of {summ['steps'] + 1} points; metrics.json status "

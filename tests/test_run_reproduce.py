@@ -99,3 +99,18 @@ def test_steady_breakdown_tool_runs(capsys):
     assert all(b[k] > 0.0 for k in ("floor", "fmu loop", "in process")), b
     assert b["in-process budget of 2 x floor"] == pytest.approx(
         2.0 * b["floor"] - (b["fmu loop"] - b["in process"]))
+
+
+def test_figure_jobs_run_in_processes_unless_this_is_a_daemon(monkeypatch):
+    """plots.draw: with processes > 1 the jobs run in other processes, in order; with 1, or
+    inside a daemonic process (a pool's worker may not start processes), in this one."""
+    import os
+    from types import SimpleNamespace
+
+    from cdvsim.master import plots
+    jobs = [(os.getpid, (), {})] * 3
+    pids = plots.draw(jobs, 2)
+    assert len(pids) == 3 and os.getpid() not in pids and len(set(pids)) <= 2
+    assert plots.draw(jobs, 1) == [os.getpid()] * 3
+    monkeypatch.setattr(plots.mp, "current_process", lambda: SimpleNamespace(daemon=True))
+    assert plots.draw(jobs, 2) == [os.getpid()] * 3
