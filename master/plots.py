@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import io
 import multiprocessing as mp
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -80,14 +79,15 @@ def _drawing_worker() -> None:
 
 def draw(jobs: Sequence[tuple], processes: int = 1) -> list:
     """Call every job (fn, args, kwargs), each drawing and saving its own figures, and return
-    their results in order. With processes > 1 in that many processes, forked from this one
-    where the platform forks safely (Linux; spawned elsewhere), so that matplotlib is imported
-    once: the figures are independent, and each job's arguments are pickled to it."""
+    their results in order. With processes > 1 in that many processes, started by the
+    platform's default method (multiprocessing's: fork on Linux up to Python 3.13, so that
+    matplotlib, imported here first, is imported once; spawn on macOS and Windows): the
+    figures are independent, and each job's arguments are pickled to it."""
     # (a daemonic process, e.g. a multiprocessing pool's worker, may not start processes)
     if processes > 1 and len(jobs) > 1 and not mp.current_process().daemon:
-        pyplot()   # (imported before the fork: the children inherit it)
-        ctx = mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
-        with ctx.Pool(processes=min(processes, len(jobs)), initializer=_drawing_worker) as pool:
+        pyplot()   # (imported before a fork: the children inherit it)
+        with mp.get_context().Pool(processes=min(processes, len(jobs)),
+                                   initializer=_drawing_worker) as pool:
             return pool.map(_draw, jobs, chunksize=1)
     return [_draw(job) for job in jobs]
 
