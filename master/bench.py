@@ -57,16 +57,19 @@ def machine() -> dict:
 # --- the plain loop ----------------------------------------------------------------------
 
 def plain_loop(fmus: dict, connections, start_values: dict, steps: int, h: float = 1e-3,
-               algorithm: str = "gauss-seidel") -> float:
+               algorithm: str = "gauss-seidel", in_process: bool = False) -> float:
     """Seconds per step of the plain fmpy loop over `steps` steps: the FMUs (instance ->
     path) instantiated and initialized with their start values, then per step the connected
     outputs read and the inputs set in the order of `algorithm`, and every FMU stepped. (The
     floor's trivial FMUs declare no dependencies, so they take the Jacobi order: the same
-    calls per step, one get and one set per FMU.)"""
+    calls per step, one get and one set per FMU.) `in_process`: fmus maps instance -> the
+    project's FMU name, and the same calls go to its slave class in this process (get_real,
+    set_real, do_step, as pythonfmu's wrapper makes them), without FMI: the models' own cost."""
     from .cosim import Connection, Master
-    from .slaves import FmuSlave
+    from .slaves import FmuSlave, InProcessSlave
 
-    slaves = {inst: FmuSlave(path, inst) for inst, path in fmus.items()}
+    slaves = {inst: (InProcessSlave(fmu, inst) if in_process else FmuSlave(fmu, inst))
+              for inst, fmu in fmus.items()}
     try:
         master = Master(slaves, [Connection(s, d) for s, d in connections], h, steps * h,
                         algorithm=algorithm, start_values=start_values)
@@ -78,24 +81,33 @@ def plain_loop(fmus: dict, connections, start_values: dict, steps: int, h: float
             s.enter_initialization_mode()
         for s in slaves.values():
             s.exit_initialization_mode()
+        def calls(s):   # (getReal, setReal, doStep) of fmpy's FMU2Slave or the slave class
+            return ((s.slave.get_real, s.slave.set_real, s.slave.do_step) if in_process
+                    else (s.fmu.getReal, s.fmu.setReal, s.fmu.doStep))
         plan = []
         for a in master.actions:
             s = slaves[a.instance]
             vrs = [s.variables[x].vr for x in a.names]
-            plan.append((a.kind == "get", s.fmu, vrs, a.slots))
-        fmu_list = [s.fmu for s in slaves.values()]
+            get, set_, _ = calls(s)
+            plan.append((a.kind == "get", get if a.kind == "get" else set_, vrs, a.slots))
+        steppers = [calls(s)[2] for s in slaves.values()]
         vals = [0.0] * master.n_slots
         t0 = time.perf_counter()
         for k in range(steps):
             t = k * h
-            for is_get, fmu, vrs, slots in plan:
+            for is_get, call, vrs, slots in plan:
                 if is_get:
-                    vals[slots[0]:slots[-1] + 1] = fmu.getReal(vrs)
+                    vals[slots[0]:slots[-1] + 1] = call(vrs)
                 else:
-                    fmu.setReal(vrs, [vals[i] for i in slots])
-            for fmu in fmu_list:
-                fmu.doStep(t, h)
-        return (time.perf_counter() - t0) / steps
+                    call(vrs, [vals[i] for i in slots])
+            for do_step in steppers:
+                do_step(t, h)
+        wall = time.perf_counter() - t0
+        failed = [f"{i}: {s.slave._failure}" for i, s in slaves.items()
+                  if in_process and s.slave._failure is not None]
+        if failed:   # (an FMU's failed doStep raises in fmpy; the slave class returns False)
+            raise RuntimeError(f"the in-process plain loop failed: {'; '.join(failed)}")
+        return wall / steps
     finally:
         for s in slaves.values():
             s.free()
@@ -112,13 +124,15 @@ def floor_pair(out_dir: Path) -> dict:
     return {"plant": paths["FloorPlant"], "controller": paths["FloorController"]}
 
 
-def scenario_pair(scenario: str, controller: str | None, pair: bool):
+def scenario_pair(scenario: str, controller: str | None, pair: bool, names: bool = False):
     """(FMUs, connections, start values) of a scenario; with `pair`, its plant and controller
-    connected as the floor is (PAIR_CONNECTIONS), else with the scenario's connections."""
+    connected as the floor is (PAIR_CONNECTIONS), else with the scenario's connections. FMUs:
+    instance -> path, or with `names` -> the project's FMU name (plain_loop's in_process)."""
     from . import run_cmd
     prep = run_cmd.prepare(scenario, controller)
     if pair:
-        fmus = {k: prep.fmus[k] for k in ("plant", "controller")}
+        fmus = {k: (prep.scenario.components[k].fmu if names else prep.fmus[k])
+                for k in ("plant", "controller")}
         sv = {k: prep.bound.start_values.get(k, {}) for k in fmus}
         return fmus, PAIR_CONNECTIONS, sv
     return prep.fmus, list(prep.bound.connections), prep.bound.start_values
@@ -213,6 +227,11 @@ def bench(repeat: int = 3, plain_seconds: float = 5.0, controllers=CONTROLLERS,
         pairs["hydraulic"] = scenario_pair(hydraulic, None, pair=False)
         for name, (fmus, conns, sv) in pairs.items():
             jobs[f"plain {name}"] = (lambda f=fmus, c=conns, s=sv: plain_loop(f, c, s, steps))
+        # the same loop on the slave classes in this process: the models' own cost, and what
+        # is left of the FMI path (the 2 x budget below)
+        main = controllers[0]
+        names, conns, sv = scenario_pair(scenario, main, pair=True, names=True)
+        jobs[f"in process {main}"] = lambda: plain_loop(names, conns, sv, steps, in_process=True)
         for c in controllers:
             jobs[f"monolithic {c}"] = (lambda c=c: monolithic_run(scenario, c, steps))
             if cosim:
@@ -241,7 +260,18 @@ def bench(repeat: int = 3, plain_seconds: float = 5.0, controllers=CONTROLLERS,
             if us.get(f"libcosim {c}") is not None:
                 out["ratios"][f"libcosim {c} / libcosim floor"] = us[f"libcosim {c}"] / us["libcosim floor"]
     out["ratio_samples"] = {k: ratio_samples(out, k) for k in out["ratios"]}
+    out["budget"] = budget_of(us, controllers[0])
     return out
+
+
+def budget_of(us: dict, controller: str) -> dict:
+    """What the plain-loop goal leaves the models (us per step, from bench's medians): the FMI
+    path of the pair = its plain loop less the same loop in process; GOAL_PLAIN x the floor less
+    that path is the models' budget in process, against their measured cost."""
+    plain, inproc = us[f"plain {controller}"], us[f"in process {controller}"]
+    fmi = plain - inproc
+    return {"FMI path": fmi, "models in process": inproc,
+            f"models' budget at {GOAL_PLAIN:g} x the floor": GOAL_PLAIN * us["floor"] - fmi}
 
 
 def goal_of(ratio: str) -> float | None:
@@ -283,6 +313,10 @@ def table(b: dict) -> str:
         verdict = ("none" if goal is None else
                    f"<= {goal} {'(met)' if v <= goal else '(NOT met)'}")
         lines.append(f"| {k} | {v:.3f} | {_spread(b['ratio_samples'][k], 3)} | {verdict} |")
+    if b.get("budget"):
+        main = next(k for k in b["us_per_step"] if k.startswith("in process ")).split(" ", 2)[2]
+        lines += ["", f"| plant + {main}, per step | us |", "|---|---|"]
+        lines += [f"| {k} | {v:.1f} |" for k, v in b["budget"].items()]
     return "\n".join(lines)
 
 

@@ -54,8 +54,14 @@ def test_bench_short(tmp_path, capsys):
     assert b["plain_steps"] == 50
     us = b["us_per_step"]
     for k in ("floor", "plain IBTSMC", "plain ABTSMC", "plain IBC", "plain hydraulic",
-              "monolithic IBTSMC"):
+              "in process IBTSMC", "monolithic IBTSMC"):
         assert us[k] > 0, k
+    # the 2 x budget: what the goal leaves the models after the FMI path, from the medians
+    bud = b["budget"]
+    assert bud["FMI path"] == pytest.approx(us["plain IBTSMC"] - us["in process IBTSMC"])
+    assert bud["models' budget at 2 x the floor"] == pytest.approx(
+        2.0 * us["floor"] - bud["FMI path"])
+    assert "| models' budget at 2 x the floor |" in cap.out
     # no ordering of the timings is asserted: 50 steps beside another test worker are noise
     # (the CI of 2026-12-15 measured libcosim's floor above libcosim's I-BTSMC); the ratios
     # are what bench reports, computed from the same medians
@@ -96,9 +102,9 @@ def test_steady_breakdown_tool_runs(capsys):
     # --budget (the note's 2 x budget): every loop measured, the budget what 2 x the floor
     # leaves after the FMI path
     b = mod.budget("IBTSMC", repeat=1, steps=20)
-    assert all(b[k] > 0.0 for k in ("floor", "fmu loop", "in process")), b
-    assert b["in-process budget of 2 x floor"] == pytest.approx(
-        2.0 * b["floor"] - (b["fmu loop"] - b["in process"]))
+    assert all(b[k] > 0.0 for k in ("floor", "plain IBTSMC", "in process IBTSMC")), b
+    assert b["models' budget at 2 x the floor"] == pytest.approx(
+        2.0 * b["floor"] - (b["plain IBTSMC"] - b["in process IBTSMC"]))
 
 
 def test_figure_jobs_run_in_processes_unless_this_is_a_daemon(monkeypatch):

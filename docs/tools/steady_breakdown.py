@@ -11,12 +11,12 @@ timed alone on the inputs of the last step (the best of 5 timeit repeats).
     python docs/tools/steady_breakdown.py --plain     # the whole step alone, no wrappers
     python docs/tools/steady_breakdown.py --budget    # what 2 x the floor leaves the models
 
-`--budget`: in one run, alternating, `--repeat` times over the first 5 s of Case 1 (bench's
-plain loop): the floor (cdvsim bench's two trivial FMUs), the plant + controller FMUs in the
-same loop, and the same slave classes stepped in process in the same order (no FMI). The FMI
-path's own cost is the FMU loop less the in-process loop; the floor includes the trivial
-models' Python (a few us), so the in-process budget below is an upper bound: 2 x floor less
-the FMI path is what plant, estimator and controller together may cost in process.
+`--budget`: cdvsim bench's rows "floor", "plain C" and "in process C" alone, alternating,
+`--repeat` times over the first 5 s of Case 1: the floor (bench's two trivial FMUs), the plant +
+controller FMUs in bench's plain loop, and the same calls to their slave classes in process (no
+FMI). The FMI path's own cost is the FMU loop less the in-process loop; the floor includes the
+trivial models' Python (a few us), so the budget is an upper bound: 2 x floor less the FMI path
+is what plant, estimator and controller together may cost in process (bench.budget_of).
 
 Instructions per step, which do not depend on the load of a shared machine (an A/B of two
 trees that times cannot resolve): the steps alone under callgrind, Collected / steps,
@@ -163,7 +163,8 @@ def breakdown(controller: str = "IBTSMC", warmup: int = 3000, steps: int = 6000,
 def budget(controller: str = "IBTSMC", repeat: int = 3, steps: int = 5000,
            h: float = 1e-3) -> dict:
     """Medians (us per step) of the floor, the FMU loop and the in-process loop over the first
-    `steps` steps, measured alternately, and the in-process budget of the 2 x goal."""
+    `steps` steps, measured alternately (cdvsim bench's plain_loop, its rows "floor", "plain
+    C" and "in process C" alone), and bench's 2 x budget of them (bench.budget_of)."""
     import statistics
     import tempfile
     from pathlib import Path
@@ -171,21 +172,20 @@ def budget(controller: str = "IBTSMC", repeat: int = 3, steps: int = 5000,
     from cdvsim.master import bench
 
     fmus, conns, sv = bench.scenario_pair("case1", controller, pair=True)
-    samples = {"floor": [], "fmu loop": [], "in process": []}
+    names, _, _ = bench.scenario_pair("case1", controller, pair=True, names=True)
+    rows = {"floor": [], f"plain {controller}": [], f"in process {controller}": []}
     with tempfile.TemporaryDirectory(prefix="cdvsim_floor_") as tmp:
         floor = bench.floor_pair(Path(tmp))
         for _ in range(repeat):
-            samples["floor"].append(bench.plain_loop(floor, bench.PAIR_CONNECTIONS, {}, steps,
-                                                     algorithm="jacobi"))
-            samples["fmu loop"].append(bench.plain_loop(fmus, conns, sv, steps, h))
-            _, _, run = steady_pair(controller, 0, h)
-            t0 = time.perf_counter()
-            run(steps)
-            samples["in process"].append((time.perf_counter() - t0) / steps)
-    out = {k: 1e6 * statistics.median(v) for k, v in samples.items()}
-    out["fmi path"] = out["fmu loop"] - out["in process"]
-    out["ratio"] = out["fmu loop"] / out["floor"]
-    out["in-process budget of 2 x floor"] = bench.GOAL_PLAIN * out["floor"] - out["fmi path"]
+            rows["floor"].append(bench.plain_loop(floor, bench.PAIR_CONNECTIONS, {}, steps, h,
+                                                  algorithm="jacobi"))
+            rows[f"plain {controller}"].append(bench.plain_loop(fmus, conns, sv, steps, h))
+            rows[f"in process {controller}"].append(
+                bench.plain_loop(names, conns, sv, steps, h, in_process=True))
+    us = {k: 1e6 * statistics.median(v) for k, v in rows.items()}
+    out = dict(us)
+    out["ratio"] = us[f"plain {controller}"] / us["floor"]
+    out.update(bench.budget_of(us, controller))
     return out
 
 
