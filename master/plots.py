@@ -84,12 +84,18 @@ def draw(jobs: Sequence[tuple], processes: int = 1) -> list:
     matplotlib, imported here first, is imported once; spawn on macOS and Windows): the
     figures are independent, and each job's arguments are pickled to it."""
     # (a daemonic process, e.g. a multiprocessing pool's worker, may not start processes)
+    pool = None
     if processes > 1 and len(jobs) > 1 and not mp.current_process().daemon:
         pyplot()   # (imported before a fork: the children inherit it)
-        with mp.get_context().Pool(processes=min(processes, len(jobs)),
-                                   initializer=_drawing_worker) as pool:
-            return pool.map(_draw, jobs, chunksize=1)
-    return [_draw(job) for job in jobs]
+        try:
+            pool = mp.get_context().Pool(processes=min(processes, len(jobs)),
+                                         initializer=_drawing_worker)
+        except (OSError, ImportError, NotImplementedError):
+            pool = None   # (no working semaphores here, e.g. no /dev/shm: drawn in this one)
+    if pool is None:
+        return [_draw(job) for job in jobs]
+    with pool:
+        return pool.map(_draw, jobs, chunksize=1)
 
 
 def _reference(s: Series) -> np.ndarray | None:

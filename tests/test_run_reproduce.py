@@ -108,8 +108,9 @@ def test_steady_breakdown_tool_runs(capsys):
 
 
 def test_figure_jobs_run_in_processes_unless_this_is_a_daemon(monkeypatch):
-    """plots.draw: with processes > 1 the jobs run in other processes, in order; with 1, or
-    inside a daemonic process (a pool's worker may not start processes), in this one."""
+    """plots.draw: with processes > 1 the jobs run in other processes, in order; with 1,
+    where no pool can be made, or inside a daemonic process (a pool's worker may not start
+    processes), in this one."""
     import os
     from types import SimpleNamespace
 
@@ -118,5 +119,10 @@ def test_figure_jobs_run_in_processes_unless_this_is_a_daemon(monkeypatch):
     pids = plots.draw(jobs, 2)
     assert len(pids) == 3 and os.getpid() not in pids and len(set(pids)) <= 2
     assert plots.draw(jobs, 1) == [os.getpid()] * 3
+    # where processes cannot be started (here: no semaphores), in this one too
+    def no_pool(*a, **k):
+        raise ImportError("This platform lacks a functioning sem_open implementation")
+    monkeypatch.setattr(plots.mp, "get_context", lambda *a: SimpleNamespace(Pool=no_pool))
+    assert plots.draw(jobs, 2) == [os.getpid()] * 3
     monkeypatch.setattr(plots.mp, "current_process", lambda: SimpleNamespace(daemon=True))
     assert plots.draw(jobs, 2) == [os.getpid()] * 3
