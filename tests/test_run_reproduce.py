@@ -105,6 +105,12 @@ def test_steady_breakdown_tool_runs(capsys):
     assert all(b[k] > 0.0 for k in ("floor", "plain IBTSMC", "in process IBTSMC")), b
     assert b["models' budget at 2 x the floor"] == pytest.approx(
         2.0 * b["floor"] - (b["plain IBTSMC"] - b["in process IBTSMC"]))
+    # --interference: the floor's FMU step and the models' step, alone and alternating
+    i = mod.interference("IBTSMC", repeat=1, steps=20, warmup=20)
+    assert all(i[k] > 0.0 for k in ("floor FMUs alone", "models in process alone",
+                                    "the two alternating")), i
+    assert i["alternation beyond the sum"] == pytest.approx(
+        i["the two alternating"] - i["floor FMUs alone"] - i["models in process alone"])
 
 
 def test_figure_jobs_run_in_processes_unless_this_is_a_daemon(monkeypatch):

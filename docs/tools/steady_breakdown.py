@@ -10,6 +10,7 @@ timed alone on the inputs of the last step (the best of 5 timeit repeats).
     python docs/tools/steady_breakdown.py [--controller IBTSMC] [--warmup 3000] [--steps 6000]
     python docs/tools/steady_breakdown.py --plain     # the whole step alone, no wrappers
     python docs/tools/steady_breakdown.py --budget    # what 2 x the floor leaves the models
+    python docs/tools/steady_breakdown.py --interference  # the two, alternating, cost more
 
 `--budget`: cdvsim bench's rows "floor", "plain C" and "in process C" alone, alternating,
 `--repeat` times over the first 5 s of Case 1: the floor (bench's two trivial FMUs), the plant +
@@ -17,6 +18,12 @@ controller FMUs in bench's plain loop, and the same calls to their slave classes
 FMI). The FMI path's own cost is the FMU loop less the in-process loop; the floor includes the
 trivial models' Python (a few us), so the budget is an upper bound: 2 x floor less the FMI path
 is what plant, estimator and controller together may cost in process (bench.budget_of).
+
+`--interference`: the floor's FMU step (its four FMI calls and two doSteps) alone, a steady
+in-process step of plant + controller alone, and the two alternating (one of each per step),
+alternately `--repeat` times: what the alternation costs beyond the sum of the two (the
+processor's caches and predictors shared by the two working sets; the FMI path of the project's
+FMUs costs more than the floor's whole step by about this much).
 
 Instructions per step, which do not depend on the load of a shared machine (an A/B of two
 trees that times cannot resolve): the steps alone under callgrind, Collected / steps,
@@ -189,6 +196,71 @@ def budget(controller: str = "IBTSMC", repeat: int = 3, steps: int = 5000,
     return out
 
 
+def interference(controller: str = "IBTSMC", repeat: int = 5, steps: int = 4000,
+                 h: float = 1e-3, warmup: int = 3000) -> dict:
+    """Medians (us per step) of the floor's FMU step alone, the steady in-process step of plant
+    + controller alone, the two alternating, and the alternation's cost beyond their sum."""
+    import statistics
+    import tempfile
+    from pathlib import Path
+
+    from cdvsim.master import bench
+    from cdvsim.master.slaves import FmuSlave
+
+    with tempfile.TemporaryDirectory(prefix="cdvsim_floor_") as tmp:
+        sl = {i: FmuSlave(path, i) for i, path in bench.floor_pair(Path(tmp)).items()}
+        try:
+            for s in sl.values():
+                s.setup_experiment(0.0, None)
+            for s in sl.values():
+                s.enter_initialization_mode()
+            for s in sl.values():
+                s.exit_initialization_mode()
+            P, C = sl["plant"].fmu, sl["controller"].fmu
+            pv = [sl["plant"].variables[f"x{i}"].vr for i in range(1, 7)]
+            cv = [sl["controller"].variables[f"x{i}"].vr for i in range(1, 7)]
+            uv, tv = [sl["controller"].variables["u"].vr], [sl["plant"].variables["tau"].vr]
+
+            def floor_step(t):   # the plain loop's calls (Jacobi order, as bench's floor)
+                x, u = P.getReal(pv), C.getReal(uv)
+                C.setReal(cv, x)
+                P.setReal(tv, u)
+                P.doStep(t, h)
+                C.doStep(t, h)
+            _, _, models = steady_pair(controller, warmup, h)
+
+            def alone_floor():
+                t0 = time.perf_counter()
+                for k in range(steps):
+                    floor_step(k * h)
+                return time.perf_counter() - t0
+
+            def alone_models():
+                t0 = time.perf_counter()
+                models(steps)
+                return time.perf_counter() - t0
+
+            def alternating():
+                t0 = time.perf_counter()
+                for k in range(steps):
+                    floor_step(k * h)
+                    models(1)
+                return time.perf_counter() - t0
+            rows = {"floor FMUs alone": alone_floor, "models in process alone": alone_models,
+                    "the two alternating": alternating}
+            samples = {k: [] for k in rows}
+            for _ in range(repeat):
+                for k, fn in rows.items():
+                    samples[k].append(fn() / steps)
+        finally:
+            for s in sl.values():
+                s.free()
+    out = {k: 1e6 * statistics.median(v) for k, v in samples.items()}
+    out["alternation beyond the sum"] = (out["the two alternating"] - out["floor FMUs alone"]
+                                         - out["models in process alone"])
+    return out
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--controller", default="IBTSMC")
@@ -204,8 +276,16 @@ def main(argv=None) -> None:
     ap.add_argument("--budget", action="store_true",
                     help="the floor, the FMU loop and the in-process loop, alternating, and "
                     "what 2 x the floor leaves the models in process (see the docstring)")
-    ap.add_argument("--repeat", type=int, default=3, help="--budget: repeats (median)")
+    ap.add_argument("--interference", action="store_true",
+                    help="the floor's FMU step and the models' in-process step, alone and "
+                    "alternating (see the docstring)")
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="--budget, --interference: repeats (median)")
     a = ap.parse_args(argv)
+    if a.interference:
+        for label, v in interference(a.controller, max(a.repeat, 1)).items():
+            print(f"| {label} | {v:.2f} |")
+        return
     if a.budget:
         for label, v in budget(a.controller, a.repeat).items():
             print(f"| {label} | {v:.2f} |")
