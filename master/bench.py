@@ -81,6 +81,7 @@ def plain_loop(fmus: dict, connections, start_values: dict, steps: int, h: float
             s.enter_initialization_mode()
         for s in slaves.values():
             s.exit_initialization_mode()
+
         def calls(s):   # (getReal, setReal, doStep) of fmpy's FMU2Slave or the slave class
             return ((s.slave.get_real, s.slave.set_real, s.slave.do_step) if in_process
                     else (s.fmu.getReal, s.fmu.setReal, s.fmu.doStep))
