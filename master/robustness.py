@@ -166,27 +166,36 @@ def columns(plan: Plan) -> list[str]:
             *sorted(metric - {"status", "error"})]
 
 
-def runner(plan: Plan):
+def runner(plan: Plan, mode: str = "cosim"):
+    """The workers' SampleRunner: the studies' FMUs through FMI (`cosim`, their files sent to
+    the workers) or their slave classes in the worker (`monolithic`: the same numbers bit for
+    bit, without FMI)."""
     import uuid
 
     from .sweep_runner import SampleRunner
     blobs = {}
-    for prep in plan.preps.values():
-        for p in prep.fmus.values():
-            blobs[Path(p).name] = Path(p).read_bytes()
-    return SampleRunner(uuid.uuid4().hex, "cosim", plan.preps, blobs, keep_instances=False)
+    if mode == "cosim":
+        for prep in plan.preps.values():
+            for p in prep.fmus.values():
+                blobs[Path(p).name] = Path(p).read_bytes()
+    return SampleRunner(uuid.uuid4().hex, mode, plan.preps, blobs, keep_instances=False)
 
 
-def definition_fields(plan: Plan, controllers) -> dict:
+def definition_fields(plan: Plan, controllers, mode: str = "cosim") -> dict:
+    """What a resumed study must share with the one it continues (the mode only when it is
+    not the default, so that a study begun before the option resumes as it was)."""
     from .resumable import content_hash
     from .sweep_runner import scenario_content
 
-    return {"controllers": list(controllers), "samples": plan.samples, "seed": plan.seed,
-            "stop_time": plan.stop_time,
-            "studies": [[s.name, s.scenario, list(s.sets), list(s.vary), list(s.controllers)]
-                        for s in plan.studies],
-            "scenarios": {k: content_hash(scenario_content(p.scenario))
-                          for k, p in sorted(plan.preps.items())}}
+    fields = {"controllers": list(controllers), "samples": plan.samples, "seed": plan.seed,
+              "stop_time": plan.stop_time,
+              "studies": [[s.name, s.scenario, list(s.sets), list(s.vary), list(s.controllers)]
+                          for s in plan.studies],
+              "scenarios": {k: content_hash(scenario_content(p.scenario))
+                            for k, p in sorted(plan.preps.items())}}
+    if mode != "cosim":
+        fields["mode"] = mode
+    return fields
 
 
 # --- the table ---------------------------------------------------------------------------
@@ -500,6 +509,10 @@ def _cmd_robustness(args) -> int:
     security = _security(args)
     controllers = list(dict.fromkeys(args.controller or CONTROLLERS))
     plan = prepare(controllers, args.samples, args.seed, args.stop_time)
+    if args.mode == "monolithic":
+        from . import run_cmd
+        for prep in plan.preps.values():
+            run_cmd.check_monolithic(prep)
     out = Path(args.out)
     cols = columns(plan)
     argv = ["robustness", *sys.argv[2:]] if sys.argv[1:2] == ["robustness"] else ["robustness"]
@@ -507,9 +520,9 @@ def _cmd_robustness(args) -> int:
                                                              else ["--resume"]))
     order = {k: j for j, k in enumerate(plan.preps)}
     job = ResumableJob("robustness", out, PARTIAL, "robustness.csv", DEFINITION,
-                       {**definition_fields(plan, controllers), "columns": cols}, cols)
+                       {**definition_fields(plan, controllers, args.mode), "columns": cols}, cols)
     status, rows, timing = job.run(
-        lambda done: iter_tasks(plan, done), runner(plan), total_tasks(plan),
+        lambda done: iter_tasks(plan, done), runner(plan, args.mode), total_tasks(plan),
         lambda rows: sorted({(r[1], int(r[0])): r for r in rows}.values(),
                             key=lambda r: (order.get(r[1], len(order)), int(r[0]))),
         resume=args.resume, workers=args.workers, scheduler=args.scheduler,
@@ -550,6 +563,9 @@ def register(sub) -> None:
     p.add_argument("--tls-ca-file", metavar="PEM")
     p.add_argument("--tls-cert", metavar="PEM")
     p.add_argument("--tls-key", metavar="PEM")
+    p.add_argument("--mode", choices=("cosim", "monolithic"), default="cosim",
+                   help="cosim: the FMUs through FMI (default); monolithic: their slave classes "
+                   "in the workers, the same numbers without FMI (about 25 %% less time)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted study in --out")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--out", required=True, help="output folder")

@@ -82,3 +82,20 @@ def test_aggregation_percentile_divergence_and_verdicts():
     assert robustness.met(agg, "noise", 1, "IBTSMC") is False      # 2 cm > 1 cm
     assert robustness.met(agg, "rms", 1, "IBTSMC") is False        # 120 > 100 N.m
     assert robustness.met(agg, "hydraulic", 1, "IBTSMC") is None   # not run
+
+
+def test_monolithic_mode_gives_the_cosim_rows():
+    """--mode monolithic (the slave classes in the worker, no FMI): the same row as the FMUs,
+    value for value, for the first sample of every study in Case 2 (the one with the switch)."""
+    plan = robustness.prepare(["IBTSMC"], 2, 0, 0.01)
+    cosim, mono = robustness.runner(plan, "cosim"), robustness.runner(plan, "monolithic")
+    assert not mono.blobs   # (no FMU files for the workers)
+    tasks = [t for t in robustness.iter_tasks(plan) if t.sample == 0 and "|2|" in t.controller]
+    assert len(tasks) == len(plan.studies)
+    for t in tasks:
+        a, b = cosim(t), mono(t)
+        assert a["status"] == b["status"] == "ok", (t, a.get("error"), b.get("error"))
+        assert a == b, t
+    fields = robustness.definition_fields(plan, ["IBTSMC"])
+    assert "mode" not in fields   # a study begun before the option resumes as it was
+    assert robustness.definition_fields(plan, ["IBTSMC"], "monolithic")["mode"] == "monolithic"
