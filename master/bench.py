@@ -261,6 +261,7 @@ def bench(repeat: int = 3, plain_seconds: float = 5.0, controllers=CONTROLLERS,
             if us.get(f"libcosim {c}") is not None:
                 out["ratios"][f"libcosim {c} / libcosim floor"] = us[f"libcosim {c}"] / us["libcosim floor"]
     out["ratio_samples"] = {k: ratio_samples(out, k) for k in out["ratios"]}
+    out["budget_controller"] = controllers[0]
     out["budget"] = budget_of(us, controllers[0])
     return out
 
@@ -315,8 +316,7 @@ def table(b: dict) -> str:
                    f"<= {goal} {'(met)' if v <= goal else '(NOT met)'}")
         lines.append(f"| {k} | {v:.3f} | {_spread(b['ratio_samples'][k], 3)} | {verdict} |")
     if b.get("budget"):
-        main = next(k for k in b["us_per_step"] if k.startswith("in process ")).split(" ", 2)[2]
-        lines += ["", f"| plant + {main}, per step | us |", "|---|---|"]
+        lines += ["", f"| plant + {b['budget_controller']}, per step | us |", "|---|---|"]
         lines += [f"| {k} | {v:.1f} |" for k, v in b["budget"].items()]
     return "\n".join(lines)
 

@@ -265,24 +265,24 @@ def run_figures(out: Path, summ: dict, columns, times, rows, tau_max,
            f" ({summ.get('preset')}, {summ['mode']})"
     w = summ["window"]
     out = Path(out)
-    jobs, paths = [], []
+    jobs = {}   # figure -> (fn, args, kwargs), the six-panel errors figure first
     if any(s.has(f"controller.z{i}") for i in range(1, 7)):
-        jobs.append((errors, ([s], out / "errors.png", f"tracking errors, {name}", range(1, 7)),
-                     {"zoom": tuple(w)}))
+        jobs["errors"] = (errors, ([s], out / "errors.png", f"tracking errors, {name}",
+                                   range(1, 7)), {"zoom": tuple(w)})
     if s.has("plant.x1"):
-        jobs.append((tracking, ([s], out / "tracking.png", f"tracking, {name}",
-                                (w[0], min(w[0] + 0.5, w[1]))), {}))
+        jobs["tracking"] = (tracking, ([s], out / "tracking.png", f"tracking, {name}",
+                                       (w[0], min(w[0] + 0.5, w[1]))), {})
     if s.has("controller.d2_hat"):
-        jobs.append((estimation, (s, out / "estimation.png", f"disturbance estimation, {name}"),
-                     {}))
+        jobs["estimation"] = (estimation, (s, out / "estimation.png",
+                                           f"disturbance estimation, {name}"), {})
     if s.has("controller.u"):
-        jobs.append((control_input, ([s], out / "input.png", f"control input, {name}", tau_max),
-                     {"zoom": (times[0], min(times[0] + 2.0, times[-1])) if len(times) > 1
-                      else None}))
+        jobs["input"] = (control_input, ([s], out / "input.png", f"control input, {name}",
+                                         tau_max),
+                         {"zoom": (times[0], min(times[0] + 2.0, times[-1])) if len(times) > 1
+                          else None})
     if s.has("plant.F1"):
-        jobs.append((tensions, ([s], out / "tensions.png", [f"cable tensions, {name}"]), {}))
-    draw(jobs, processes)
-    for fig in ("tracking", "errors", "estimation", "input", "tensions"):
-        if any(job[1][1] == out / f"{fig}.png" for job in jobs):
-            paths.append(out / f"{fig}.png")
-    return paths
+        jobs["tensions"] = (tensions, ([s], out / "tensions.png", [f"cable tensions, {name}"]),
+                            {})
+    draw(list(jobs.values()), processes)
+    return [out / f"{f}.png" for f in ("tracking", "errors", "estimation", "input", "tensions")
+            if f in jobs]

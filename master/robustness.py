@@ -172,9 +172,13 @@ def runner(plan: Plan, mode: str = "cosim"):
     bit, without FMI)."""
     import uuid
 
+    from . import run_cmd
     from .sweep_runner import SampleRunner
     blobs = {}
-    if mode == "cosim":
+    if mode == "monolithic":   # (every component one of the project's FMUs, or exit 2)
+        for prep in plan.preps.values():
+            run_cmd.check_monolithic(prep)
+    else:
         for prep in plan.preps.values():
             for p in prep.fmus.values():
                 blobs[Path(p).name] = Path(p).read_bytes()
@@ -509,20 +513,17 @@ def _cmd_robustness(args) -> int:
     security = _security(args)
     controllers = list(dict.fromkeys(args.controller or CONTROLLERS))
     plan = prepare(controllers, args.samples, args.seed, args.stop_time)
-    if args.mode == "monolithic":
-        from . import run_cmd
-        for prep in plan.preps.values():
-            run_cmd.check_monolithic(prep)
     out = Path(args.out)
     cols = columns(plan)
     argv = ["robustness", *sys.argv[2:]] if sys.argv[1:2] == ["robustness"] else ["robustness"]
     hint = "resume with: " + shlex.join(["cdvsim", *argv] + ([] if "--resume" in argv
                                                              else ["--resume"]))
     order = {k: j for j, k in enumerate(plan.preps)}
+    run_one = runner(plan, args.mode)
     job = ResumableJob("robustness", out, PARTIAL, "robustness.csv", DEFINITION,
                        {**definition_fields(plan, controllers, args.mode), "columns": cols}, cols)
     status, rows, timing = job.run(
-        lambda done: iter_tasks(plan, done), runner(plan, args.mode), total_tasks(plan),
+        lambda done: iter_tasks(plan, done), run_one, total_tasks(plan),
         lambda rows: sorted({(r[1], int(r[0])): r for r in rows}.values(),
                             key=lambda r: (order.get(r[1], len(order)), int(r[0]))),
         resume=args.resume, workers=args.workers, scheduler=args.scheduler,
