@@ -15,6 +15,10 @@ Measured in one run, so that the ratios compare numbers taken under the same loa
   floor's two trivial FMUs in libcosim (its own cost per step, the rows' reference);
 * monolithic: `--mode monolithic` (the same functions without FMI).
 
+`--set INST.VAR=VALUE` (as `cdvsim run --set`) applies a start value to every run of the
+project's FMUs (not to the floor): what a configuration costs against the same floor, e.g.
+`--set controller.state_estimator=false`.
+
 Every number is the median of `--repeat` runs; the runs of one repeat are taken one after the
 other (alternating), so a change of load hits all of them. The table shows each row's range of
 samples and each ratio's range over the repeats (the ratio of one repeat's samples): on a shared
@@ -125,12 +129,14 @@ def floor_pair(out_dir: Path) -> dict:
     return {"plant": paths["FloorPlant"], "controller": paths["FloorController"]}
 
 
-def scenario_pair(scenario: str, controller: str | None, pair: bool, names: bool = False):
-    """(FMUs, connections, start values) of a scenario; with `pair`, its plant and controller
-    connected as the floor is (PAIR_CONNECTIONS), else with the scenario's connections. FMUs:
-    instance -> path, or with `names` -> the project's FMU name (plain_loop's in_process)."""
+def scenario_pair(scenario: str, controller: str | None, pair: bool, names: bool = False,
+                  sets=()):
+    """(FMUs, connections, start values) of a scenario with `sets` (--set INST.VAR=VALUE); with
+    `pair`, its plant and controller connected as the floor is (PAIR_CONNECTIONS), else with
+    the scenario's connections. FMUs: instance -> path, or with `names` -> the project's FMU
+    name (plain_loop's in_process)."""
     from . import run_cmd
-    prep = run_cmd.prepare(scenario, controller)
+    prep = run_cmd.prepare(scenario, controller, None, list(sets))
     if pair:
         fmus = {k: (prep.scenario.components[k].fmu if names else prep.fmus[k])
                 for k in ("plant", "controller")}
@@ -141,13 +147,14 @@ def scenario_pair(scenario: str, controller: str | None, pair: bool, names: bool
 
 # --- whole run, libcosim, monolithic -----------------------------------------------------
 
-def whole_run(scenario: str, controller: str | None) -> float:
-    """Seconds per step of `cdvsim run SCENARIO --no-plots` as a process of its own."""
+def whole_run(scenario: str, controller: str | None, sets=()) -> float:
+    """Seconds per step of `cdvsim run SCENARIO --no-plots [--set ...]` as a process of its own."""
     from . import run_cmd
-    n = run_cmd.prepare(scenario, controller).scenario.n_steps
+    n = run_cmd.prepare(scenario, controller, None, list(sets)).scenario.n_steps
     with tempfile.TemporaryDirectory(prefix="cdvsim_bench_") as tmp:
         cmd = [sys.executable, "-m", "cdvsim.master.cli", "run", scenario, "--out", tmp,
                "--no-plots"] + (["--controller", controller] if controller else [])
+        cmd += [a for s in sets for a in ("--set", s)]
         t0 = time.perf_counter()
         r = subprocess.run(cmd, capture_output=True, text=True)
         wall = time.perf_counter() - t0
@@ -181,8 +188,11 @@ def libcosim_floor(fmus: dict, steps: int) -> float | None:
     return wall / steps
 
 
-def libcosim_run(scenario: str, controller: str, steps: int) -> float | None:
-    """Seconds per step of the exported scenario in libcosim (None without libcosimpy)."""
+def libcosim_run(scenario: str, controller: str, steps: int, sets=()) -> float | None:
+    """Seconds per step of the exported scenario (with `sets`) in libcosim (None without
+    libcosimpy). (An FMU whose initialization fails ends this process here: libcosim lets its
+    cosim::error escape. bench runs the plain loops of the same configuration first, where
+    such a failure is reported.)"""
     try:
         from libcosimpy.CosimExecution import CosimExecution
         from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
@@ -191,7 +201,7 @@ def libcosim_run(scenario: str, controller: str, steps: int) -> float | None:
     from . import export, run_cmd
     log_output_level(CosimLogLevel.ERROR)
     with tempfile.TemporaryDirectory(prefix="cdvsim_bench_cosim_") as tmp:
-        export.export(run_cmd.prepare(scenario, controller), Path(tmp))
+        export.export(run_cmd.prepare(scenario, controller, None, list(sets)), Path(tmp))
         ex = CosimExecution.from_osp_config_file(osp_path=str(Path(tmp) / "OspSystemStructure.xml"))
         t0 = time.perf_counter()
         ok = ex.simulate_until(target_time=round(steps * 1e-3 * 1e9))
@@ -201,9 +211,9 @@ def libcosim_run(scenario: str, controller: str, steps: int) -> float | None:
     return wall / steps
 
 
-def monolithic_run(scenario: str, controller: str, steps: int) -> float:
+def monolithic_run(scenario: str, controller: str, steps: int, sets=()) -> float:
     from . import run_cmd
-    prep = run_cmd.shorten(run_cmd.prepare(scenario, controller), steps * 1e-3)
+    prep = run_cmd.shorten(run_cmd.prepare(scenario, controller, None, list(sets)), steps * 1e-3)
     r = run_cmd.execute(prep, "monolithic")
     if r.status != "ok":
         raise RuntimeError(f"monolithic run failed: {r.error}")
@@ -214,8 +224,11 @@ def monolithic_run(scenario: str, controller: str, steps: int) -> float:
 
 def bench(repeat: int = 3, plain_seconds: float = 5.0, controllers=CONTROLLERS,
           hydraulic: str = "case1_hydraulic", scenario: str = "case1",
-          whole: bool = True, cosim: bool = True) -> dict:
+          whole: bool = True, cosim: bool = True, sets=()) -> dict:
+    """The measurements of the module docstring, `repeat` times each, alternating; `sets`
+    (--set INST.VAR=VALUE) apply to every run of the project's FMUs (not to the floor)."""
     steps = round(plain_seconds / 1e-3)
+    sets = list(sets)
     with tempfile.TemporaryDirectory(prefix="cdvsim_floor_") as tmp:
         floor = floor_pair(Path(tmp))
         jobs = {"floor": lambda: plain_loop(floor, PAIR_CONNECTIONS, {}, steps,
@@ -224,30 +237,31 @@ def bench(repeat: int = 3, plain_seconds: float = 5.0, controllers=CONTROLLERS,
             jobs["libcosim floor"] = lambda: libcosim_floor(floor, steps)
         pairs = {}
         for c in controllers:
-            pairs[c] = scenario_pair(scenario, c, pair=True)
-        pairs["hydraulic"] = scenario_pair(hydraulic, None, pair=False)
+            pairs[c] = scenario_pair(scenario, c, pair=True, sets=sets)
+        pairs["hydraulic"] = scenario_pair(hydraulic, None, pair=False, sets=sets)
         for name, (fmus, conns, sv) in pairs.items():
             jobs[f"plain {name}"] = (lambda f=fmus, c=conns, s=sv: plain_loop(f, c, s, steps))
         # the same loop on the slave classes in this process: the models' own cost, and what
         # is left of the FMI path (the 2 x budget below)
         main = controllers[0]
-        names, conns, sv = scenario_pair(scenario, main, pair=True, names=True)
+        names, conns, sv = scenario_pair(scenario, main, pair=True, names=True, sets=sets)
         jobs[f"in process {main}"] = lambda: plain_loop(names, conns, sv, steps, in_process=True)
         for c in controllers:
-            jobs[f"monolithic {c}"] = (lambda c=c: monolithic_run(scenario, c, steps))
+            jobs[f"monolithic {c}"] = (lambda c=c: monolithic_run(scenario, c, steps, sets))
             if cosim:
-                jobs[f"libcosim {c}"] = (lambda c=c: libcosim_run(scenario, c, steps))
+                jobs[f"libcosim {c}"] = (lambda c=c: libcosim_run(scenario, c, steps, sets))
             if whole:
-                jobs[f"whole {c}"] = (lambda c=c: whole_run(scenario, c))
+                jobs[f"whole {c}"] = (lambda c=c: whole_run(scenario, c, sets))
         if whole:
-            jobs["whole hydraulic"] = lambda: whole_run(hydraulic, None)
+            jobs["whole hydraulic"] = lambda: whole_run(hydraulic, None, sets)
         samples: dict[str, list] = {k: [] for k in jobs}
         for _ in range(repeat):
             for k, fn in jobs.items():
                 samples[k].append(fn())
     us = {k: (None if any(v is None for v in vs) else 1e6 * statistics.median(vs))
           for k, vs in samples.items()}
-    out = {"machine": machine(), "repeat": repeat, "plain_steps": steps, "us_per_step": us,
+    out = {"machine": machine(), "repeat": repeat, "plain_steps": steps, "sets": sets,
+           "us_per_step": us,
            "samples_us": {k: [None if v is None else 1e6 * v for v in vs]
                           for k, vs in samples.items()},
            "ratios": {}}
@@ -304,7 +318,9 @@ def table(b: dict) -> str:
     mc, us = b["machine"], b["us_per_step"]
     load = f", load average {mc['load_average']:.1f}" if mc.get("load_average") is not None else ""
     lines = [f"{mc['cpu']}, {mc['cores']} cores, Python {mc['python']}{load}; medians of "
-             f"{b['repeat']} (plain loops over {b['plain_steps']} steps of 1 ms)", "",
+             f"{b['repeat']} (plain loops over {b['plain_steps']} steps of 1 ms)"
+             + (f"; the project's FMUs with --set {', '.join(b['sets'])}" if b.get("sets") else ""),
+             "",
              "| what | us per step | samples |", "|---|---|---|"]
     for k, v in us.items():
         lines.append(f"| {k} | {'n/a' if v is None else f'{v:.1f}'} | "
@@ -328,7 +344,7 @@ def _cmd_bench(args) -> int:
         raise UsageError(f"--plain-seconds: {args.plain_seconds} must be > 0")
     try:
         b = bench(args.repeat, args.plain_seconds, whole=not args.no_whole,
-                  cosim=not args.no_libcosim)
+                  cosim=not args.no_libcosim, sets=args.set or ())
     except RuntimeError as err:
         print(f"cdvsim bench: {err}", file=sys.stderr)
         return 1
@@ -354,5 +370,10 @@ def register(sub) -> None:
                    "(default 5)")
     p.add_argument("--no-whole", action="store_true", help="skip the whole-process runs")
     p.add_argument("--no-libcosim", action="store_true", help="skip libcosim")
+    p.add_argument("--set", action="append", metavar="INST.VAR=VALUE",
+                   help="a start value for every run of the project's FMUs (plain loops, in "
+                   "process, monolithic, libcosim, whole runs; not the floor), as `cdvsim run "
+                   "--set`: what a configuration costs, e.g. controller.state_estimator=false "
+                   "(repeatable)")
     p.add_argument("--out", metavar="DIR", help="also write DIR/bench.json and DIR/bench.md")
     p.set_defaults(func=_cmd_bench)

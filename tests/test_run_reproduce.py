@@ -78,6 +78,55 @@ def test_bench_short(tmp_path, capsys):
             us["libcosim IBTSMC"] / us["libcosim floor"])
 
 
+@needs_controllers
+def test_bench_set_reaches_every_run_of_the_projects_fmus(tmp_path, capsys, monkeypatch):
+    """`bench --set`: the start values apply to every kind of run of the project's FMUs (a
+    controller parameter out of range fails each of them, by its name), not to the floor; the
+    table and bench.json say which; an unknown variable is a one-line usage error."""
+    from cdvsim.master import bench
+    bad = ["controller.tau_m=-1"]
+    fmus, conns, sv = bench.scenario_pair("case1", "IBTSMC", pair=True, sets=bad)
+    with pytest.raises(RuntimeError, match="tau_m"):
+        bench.plain_loop(fmus, conns, sv, 5)
+    names, conns, sv = bench.scenario_pair("case1", "IBTSMC", pair=True, names=True, sets=bad)
+    with pytest.raises(RuntimeError, match="tau_m"):
+        bench.plain_loop(names, conns, sv, 5, in_process=True)
+    with pytest.raises(RuntimeError, match="tau_m"):
+        bench.monolithic_run("case1", "IBTSMC", 5, bad)
+    with pytest.raises(RuntimeError, match="tau_m"):
+        bench.whole_run("case1", "IBTSMC", bad)
+    # libcosim ends the whole process on an FMU's failed initialization (an uncaught
+    # cosim::error), so its run is stopped at the export, where the start values are read
+    from cdvsim.master import export
+    seen = {}
+
+    def stop_at_export(prep, out):
+        seen.update(prep.bound.start_values["controller"])
+        raise RuntimeError("stopped at the export")
+    monkeypatch.setattr(export, "export", stop_at_export)
+    try:
+        import libcosimpy  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        with pytest.raises(RuntimeError, match="stopped at the export"):
+            bench.libcosim_run("case1", "IBTSMC", 5, bad)
+        assert seen["tau_m"] == -1.0
+    # a configuration that runs: measured against the untouched floor, and said so
+    rc = cli.main(["bench", "--repeat", "1", "--plain-seconds", "0.02", "--no-whole",
+                   "--no-libcosim", "--set", "controller.state_estimator=false",
+                   "--out", str(tmp_path)])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    assert "the project's FMUs with --set controller.state_estimator=false" in cap.out
+    b = json.loads((tmp_path / "bench.json").read_text())
+    assert b["sets"] == ["controller.state_estimator=false"] and b["us_per_step"]["floor"] > 0
+    assert cli.main(["bench", "--set", "controller.nosuch=1", "--no-whole"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["cdvsim bench: error: --set controller.nosuch=1: instance 'controller' "
+                   "(IBTSMC) has no variable 'nosuch'"]
+
+
 def test_reproduce_bad_input(tmp_path, capsys):
     assert cli.main(["reproduce", "--out", str(tmp_path), "--preset", "fast"]) == 2
     assert "unknown preset 'fast'" in capsys.readouterr().err
