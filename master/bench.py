@@ -344,7 +344,7 @@ def _cmd_bench(args) -> int:
         raise UsageError(f"--plain-seconds: {args.plain_seconds} must be > 0")
     try:
         b = bench(args.repeat, args.plain_seconds, whole=not args.no_whole,
-                  cosim=not args.no_libcosim, sets=args.set or ())
+                  cosim=not args.no_libcosim, sets=args.set)
     except RuntimeError as err:
         print(f"cdvsim bench: {err}", file=sys.stderr)
         return 1
@@ -370,10 +370,10 @@ def register(sub) -> None:
                    "(default 5)")
     p.add_argument("--no-whole", action="store_true", help="skip the whole-process runs")
     p.add_argument("--no-libcosim", action="store_true", help="skip libcosim")
-    p.add_argument("--set", action="append", metavar="INST.VAR=VALUE",
-                   help="a start value for every run of the project's FMUs (plain loops, in "
+    p.add_argument("--set", action="extend", nargs="+", default=[], metavar="INSTANCE.VAR=VALUE",
+                   help="start values for every run of the project's FMUs (plain loops, in "
                    "process, monolithic, libcosim, whole runs; not the floor), as `cdvsim run "
                    "--set`: what a configuration costs, e.g. controller.state_estimator=false "
-                   "(repeatable)")
+                   "(--set a.x=1 b.y=2, repeatable)")
     p.add_argument("--out", metavar="DIR", help="also write DIR/bench.json and DIR/bench.md")
     p.set_defaults(func=_cmd_bench)
