@@ -145,7 +145,8 @@ def test_steady_breakdown_tool_runs(capsys):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     out = mod.breakdown("IBTSMC", warmup=20, steps=40)
-    assert set(out) >= {"step", "compiled chain", "compiled prediction", "compiled plant RK4 step"}
+    assert set(out) >= {"step", "compiled chain", "compiled prediction", "compiled plant RK4 step",
+                        "compiled chain, in the loop", "compiled prediction, in the loop"}
     assert all(v > 0.0 for v in out.values()), [k for k, v in out.items() if not v > 0.0]
     assert all(getattr(cls, name).__qualname__.endswith(name) for cls, name, _ in mod.METHODS)
     # --budget (the note's 2 x budget): every loop measured, the budget what 2 x the floor

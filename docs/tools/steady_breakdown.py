@@ -5,7 +5,9 @@ classes (the FMUs' Python, as `--mode monolithic` runs them) connected as `cdvsi
 plain loop connects the FMUs (x1..x6 to the controller, u to the plant's tau), stepped past the
 transient, then timed per step with each listed method wrapped in a timer (inclusive times;
 the wrappers add about 0.2 us per call), and the compiled straight-line functions (cdv_autodiff)
-timed alone on the inputs of the last step (the best of 5 timeit repeats).
+timed alone on the inputs of the last step (the best of 5 timeit repeats). The chain and the
+estimator's prediction are also timed where the loop calls them ("..., in the loop"): the same
+function costs more there than alone, where the processor's caches and predictors hold only it.
 
     python docs/tools/steady_breakdown.py [--controller IBTSMC] [--warmup 3000] [--steps 6000]
     python docs/tools/steady_breakdown.py --plain     # the whole step alone, no wrappers
@@ -72,6 +74,7 @@ def _timed(acc: dict, label: str, fn):
             return fn(*args, **kwargs)
         finally:
             acc[label] += clock() - t0
+    wrapper.__wrapped__ = fn
     return wrapper
 
 
@@ -127,11 +130,24 @@ def breakdown(controller: str = "IBTSMC", warmup: int = 3000, steps: int = 6000,
                    ("controller", C, "do_step")]
     for inst, obj, name in slave_calls:
         acc[f"{inst} slave {name}"] = 0.0
+    # the compiled chain and prediction timed where the loop calls them, against the same
+    # functions alone below (the processor's caches and predictors then hold only them)
+    ctrl = C.ctrl
+    cc, e = ctrl.core, ctrl.est
+    chains = dict(cc._compiled)
+    in_loop = {"compiled chain, in the loop": 0.0}
+    if e is not None:
+        in_loop["compiled prediction, in the loop"] = 0.0
+    acc.update(in_loop)
     try:
         for (cls, name, fn), (_, _, label) in zip(saved, METHODS):
             setattr(cls, name, _timed(acc, label, fn))
         for inst, obj, name in slave_calls:
             setattr(obj, name, _timed(acc, f"{inst} slave {name}", getattr(obj, name)))
+        for key, fn in chains.items():
+            cc._compiled[key] = _timed(acc, "compiled chain, in the loop", fn)
+        if e is not None:
+            e._predict = _timed(acc, "compiled prediction, in the loop", e.__dict__["_predict"])
         t0 = time.perf_counter()
         run(steps)
         total = time.perf_counter() - t0
@@ -140,11 +156,12 @@ def breakdown(controller: str = "IBTSMC", warmup: int = 3000, steps: int = 6000,
             setattr(cls, name, fn)
         for _, obj, name in slave_calls:
             obj.__dict__.pop(name, None)
+        cc._compiled.update(chains)
+        if e is not None:
+            e._predict = e._predict.__wrapped__
     out = {"step": 1e6 * total / steps}
     out.update({label: 1e6 * v / steps for label, v in acc.items()})
     # the compiled functions alone, on the inputs of the last step
-    ctrl = C.ctrl
-    cc, e = ctrl.core, ctrl.est
     captured = {}
     key = (cc.fast, bool(cc._dhat_rate) and cc._two)
     fn = cc._compiled[key]
