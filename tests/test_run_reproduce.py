@@ -134,6 +134,22 @@ def test_reproduce_bad_input(tmp_path, capsys):
     assert cli.main(["bench", "--repeat", "0"]) == 2
 
 
+def test_run_phases_tool_runs():
+    """docs/tools/run_phases.py (the README's phases of a whole run) on 50 steps: every phase
+    measured, and together they are the process's wall."""
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parent.parent / "docs" / "tools" / "run_phases.py"
+    spec = importlib.util.spec_from_file_location("run_phases", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    p = mod.phases("case1", None, 0.05)
+    assert p.pop("status") == "ok"
+    wall = p.pop("wall")
+    assert all(v > 0.0 for v in p.values()), p
+    assert sum(p.values()) == pytest.approx(wall)
+
+
 def test_steady_breakdown_tool_runs(capsys):
     """docs/tools/steady_breakdown.py (the in-process breakdowns of docs/cases_bench.md) on a
     few steps: every listed part was called (a renamed method would leave a zero or raise),
