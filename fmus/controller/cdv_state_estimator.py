@@ -675,29 +675,32 @@ class StateEstimator:
         channel); real measurement noise never repeats a float exactly."""
         if not self.started or self.K is None:
             return [float(v) for v in y], list(self.d), list(self.dd)
-        x = list(self.x)
+        prior = self.x
+        x = list(prior)
         d = list(self.d)
         dd = list(self.dd)
         last = self._y_last
         r = y if raw is None else raw
         lag = self.lag   # the estimate at the instant each channel's sample was taken
+        gains, jump, fast, second = self.K, self.jump, self._K_fast, self.order == 2
         for j, (ip, iv) in enumerate(AXES):
-            ep = y[ip] - (self.x[ip] - lag[ip])
-            ev = y[iv] - (self.x[iv] - lag[iv])
+            ep = y[ip] - (prior[ip] - lag[ip])
+            ev = y[iv] - (prior[iv] - lag[iv])
             if last is not None:
                 if r[ip] == last[ip]:
                     ep = 0.0
                 if r[iv] == last[iv]:
                     ev = 0.0
-            K = self.K[j]
-            m = self.jump[j]
-            if m > 0.0 and self._K_fast is not None:   # a jump: towards the fast gains
+            K = gains[j]
+            m = jump[j]
+            if m > 0.0 and fast is not None:   # a jump: towards the fast gains
                 K = [[a + m * (b - a) for a, b in zip(ra, rb)]
-                     for ra, rb in zip(K, self._K_fast[j])]
-            x[ip] += K[0][0] * ep + K[0][1] * ev
-            x[iv] += K[1][0] * ep + K[1][1] * ev
-            d[j] += K[2][0] * ep + K[2][1] * ev
-            if self.order == 2:
+                     for ra, rb in zip(K, fast[j])]
+            kp, kv, kd = K[0], K[1], K[2]
+            x[ip] += kp[0] * ep + kp[1] * ev
+            x[iv] += kv[0] * ep + kv[1] * ev
+            d[j] += kd[0] * ep + kd[1] * ev
+            if second:
                 dd[j] += K[3][0] * ep + K[3][1] * ev
         return x, d, dd
 
@@ -913,13 +916,13 @@ class StateEstimator:
         multiples of one value (noise), or never 0 (a smooth motion's a dt^2): no resolution
         (inf). (The smallest change itself is no quantum: a precise signal moving steadily
         changes by its speed times dt at every sample.)"""
+        active = self._res_active
+        if not active:   # (every channel decided)
+            return
         dys, mins, ns, zs, res = (self._res_dy, self._res_min, self._res_n, self._res_zero,
                                   self.resolution)
         tol = RESOLUTION_RTOL
         N = RESOLUTION_COUNT
-        active = self._res_active
-        if not active:
-            return
         for c in active:
             dy = y[c] - last[c]
             dp = dys[c]

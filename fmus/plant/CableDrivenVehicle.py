@@ -81,19 +81,21 @@ class CableDrivenVehicle(fmi.CdvSlave):
                                                        self.p.disturbance_scale))
         return v
 
-    #: fmi2GetReal batches: value references -> ((0, i) state x_i+1 | (1, j) derived value
-    #: j of _values()), () when the batch has another variable
+    #: fmi2GetReal batches: value references -> (((0, i) state x_i+1 | (1, j) derived value
+    #: j of _values()) per reference, whether one is derived), () when one is another variable
     _batches = None
 
     def _get_plan(self, key):
-        """(0, i) state x_i+1 | (1, j) derived value j of _values() per reference of a get
-        batch, () when one is another variable."""
+        """The plan of a get batch: ((0, i) state x_i+1 | (1, j) derived value j of _values()
+        per reference, whether any is derived); () when one is another variable."""
         where = {name: (0, i) for i, (name, _) in enumerate(STATE_DOC)}
         where.update({name: (1, j) for j, name in enumerate(
             ("F1", "F2", "F3") + tuple(n for n, _ in UNCERTAINTY_DOC))})
         names = {vr: v.name for vr, v in self.vars.items()}
-        return (tuple(where[names[vr]] for vr in key)
-                if key and all(names.get(vr) in where for vr in key) else ())
+        if not (key and all(names.get(vr) in where for vr in key)):
+            return ()
+        pairs = tuple(where[names[vr]] for vr in key)
+        return pairs, any(k for k, _ in pairs)
 
     def get_real(self, vrs):
         """fmi2GetReal: states and derived outputs (tensions, uncertainties) read in one pass,
@@ -102,9 +104,10 @@ class CableDrivenVehicle(fmi.CdvSlave):
         plan = self.batch_plan("_batches", vrs, self._get_plan)
         if not plan or not self._initialized:
             return super().get_real(vrs)
+        pairs, derived = plan
         x = self.x
-        d = (self._derived or self._values()) if any(k for k, _ in plan) else None
-        return [float(x[i]) if k == 0 else float(d[i]) for k, i in plan]
+        d = (self._derived or self._values()) if derived else None
+        return [float(x[i]) if k == 0 else float(d[i]) for k, i in pairs]
 
     @property
     def case(self) -> int:
