@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 
@@ -148,6 +149,24 @@ def test_run_phases_tool_runs():
     wall = p.pop("wall")
     assert all(v > 0.0 for v in p.values()), p
     assert sum(p.values()) == pytest.approx(wall)
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
+def test_native_probe_gives_the_same_bits(tmp_path):
+    """docs/tools/native_probe.py (the note's estimate of native code): the models with every
+    compiled function in C give the interpreted models' u bit for bit over the first 300 steps
+    of Case 1 (the transient: saturation, the shaping, the estimator's start)."""
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parent.parent / "docs" / "tools" / "native_probe.py"
+    spec = importlib.util.spec_from_file_location("native_probe", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    py = mod.step_us("python", "IBTSMC", 30, tmp_path, check=300, warmup=300)
+    nat = mod.step_us("native", "IBTSMC", 30, tmp_path, check=300, warmup=300)
+    assert len(list(tmp_path.glob("*.so"))) >= 4   # chain, prediction, plant RK4, observer
+    assert len(py["u"]) == 300 and py["u"] == nat["u"]
+    assert py["median_us"] > 0 and nat["median_us"] > 0
 
 
 def test_steady_breakdown_tool_runs(capsys):
