@@ -314,6 +314,13 @@ def ratio_samples(b: dict, ratio: str) -> list:
             if x is not None and y is not None]
 
 
+def spans_goal(samples, goal: float) -> bool:
+    """Whether a ratio's repeats lie on both sides of its goal: the machine's scatter within
+    the run is as large as the margin, and the median's verdict could have gone either way."""
+    vals = [v for v in samples if v is not None]
+    return bool(vals) and min(vals) <= goal < max(vals)
+
+
 def table(b: dict) -> str:
     mc, us = b["machine"], b["us_per_step"]
     load = f", load average {mc['load_average']:.1f}" if mc.get("load_average") is not None else ""
@@ -330,6 +337,9 @@ def table(b: dict) -> str:
         goal = goal_of(k)
         verdict = ("none" if goal is None else
                    f"<= {goal} {'(met)' if v <= goal else '(NOT met)'}")
+        if goal is not None and spans_goal(b["ratio_samples"][k], goal):
+            # the verdict is the median's; the repeats alone would have given both
+            verdict += ", the repeats on both sides"
         lines.append(f"| {k} | {v:.3f} | {_spread(b['ratio_samples'][k], 3)} | {verdict} |")
     if b.get("budget"):
         lines += ["", f"| plant + {b['budget_controller']}, per step | us |", "|---|---|"]

@@ -46,6 +46,7 @@ def test_reproduce_short_horizon_in_parallel(tmp_path, capsys):
 def test_bench_short(tmp_path, capsys):
     """bench on 50 steps (no whole-process runs): the floor, every plain loop, libcosim and
     monolithic measured, the ratios against the floor reported."""
+    from cdvsim.master import bench
     rc = cli.main(["bench", "--repeat", "1", "--plain-seconds", "0.05", "--no-whole",
                    "--out", str(tmp_path)])
     cap = capsys.readouterr()
@@ -72,6 +73,13 @@ def test_bench_short(tmp_path, capsys):
     assert b["ratio_samples"]["plain IBTSMC / floor"] == pytest.approx(
         [x / y for x, y in zip(s["plain IBTSMC"], s["floor"])])
     assert "| ratio | measured | per repeat | goal |" in cap.out
+    # a verdict that the repeats alone would have given both ways says so
+    assert bench.spans_goal([1.25, 1.31], 1.3) and not bench.spans_goal([1.31, 1.4], 1.3)
+    assert not bench.spans_goal([1.2, 1.29], 1.3) and not bench.spans_goal([], 1.3)
+    b2 = dict(b, ratios={"whole IBC / plain IBC": 1.33},
+              ratio_samples={"whole IBC / plain IBC": [1.27, 1.33, 1.39]})
+    assert "| whole IBC / plain IBC | 1.330 | 1.270-1.390 | <= 1.3 (NOT met), the repeats on both sides |" \
+        in bench.table(b2)
     assert f"| floor | {us['floor']:.1f} | {min(s['floor']):.1f}-{max(s['floor']):.1f} |" in cap.out
     if us.get("libcosim floor") is not None:   # libcosimpy installed: its own floor, and ours
         assert us["libcosim floor"] > 0 and us["libcosim IBTSMC"] > 0
