@@ -30,6 +30,12 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 _C_OPS = {"add": "+", "sub": "-", "mul": "*", "div": "/"}
+#: cdv_autodiff's one-argument operations in C (its _expr writes the same in Python)
+_C_UNARY = {"neg": "-{a}", "exp": "exp({a})", "sin": "sin({a})", "cos": "cos({a})",
+            "abs": "fabs({a})", "sign": "({a} > 0.0 ? 1.0 : ({a} < 0.0 ? -1.0 : 0.0))",
+            "sat": "({a} > 1.0 ? 1.0 : ({a} < -1.0 ? -1.0 : {a}))",
+            "ind": "((-1.0 < {a} && {a} < 1.0) ? 1.0 : 0.0)", "pos": "({a} > 0.0 ? {a} : 0.0)",
+            "step": "({a} > 0.0 ? 1.0 : 0.0)"}
 
 
 def c_source(tape, leaves, outputs, fname: str, ad) -> tuple[str, int, int]:
@@ -59,24 +65,10 @@ def c_source(tape, leaves, outputs, fname: str, ad) -> tuple[str, int, int]:
         a = name(op[1][0])
         if kind in _C_OPS:
             e = f"{a} {_C_OPS[kind]} {name(op[1][1])}"
-        elif kind == "neg":
-            e = f"-{a}"
-        elif kind in ("exp", "sin", "cos"):
-            e = f"{kind}({a})"
-        elif kind == "abs":
-            e = f"fabs({a})"
-        elif kind == "sign":
-            e = f"({a} > 0.0 ? 1.0 : ({a} < 0.0 ? -1.0 : 0.0))"
-        elif kind == "sat":
-            e = f"({a} > 1.0 ? 1.0 : ({a} < -1.0 ? -1.0 : {a}))"
-        elif kind == "ind":
-            e = f"((-1.0 < {a} && {a} < 1.0) ? 1.0 : 0.0)"
-        elif kind == "pos":
-            e = f"({a} > 0.0 ? {a} : 0.0)"
-        elif kind == "step":
-            e = f"({a} > 0.0 ? 1.0 : 0.0)"
         elif kind == "powc":
             e = f"pow({a}, {float(op[1][1])!r})"
+        elif kind in _C_UNARY:
+            e = _C_UNARY[kind].format(a=a)
         else:
             raise ValueError(f"unknown operation {kind}")
         lines.append(f"  const double v{k} = {e};")
@@ -129,7 +121,7 @@ def install(cache: Path) -> None:
 
 
 CHILD = r"""
-import json, sys, time
+import json, sys
 sys.path.insert(0, sys.argv[1])
 import native_probe, steady_breakdown as sb
 from pathlib import Path
@@ -141,13 +133,7 @@ for _ in range(int(sys.argv[6])):
     run(1)
     us.append(C.ctrl._u_last)
 run(max(0, int(sys.argv[7]) - int(sys.argv[6])))
-n = max(1, int(sys.argv[5]) // 3)
-blocks = []
-for _ in range(7):
-    t0 = time.perf_counter()
-    run(n)
-    blocks.append((time.perf_counter() - t0) / n * 1e6)
-blocks.sort()
+blocks = sb.block_times(run, int(sys.argv[5]))
 print(json.dumps({"median_us": blocks[3], "u": [v.hex() for v in us]}))
 """
 

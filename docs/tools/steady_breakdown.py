@@ -118,6 +118,17 @@ def steady_pair(controller: str, warmup: int, h: float = 1e-3, stop_time: float 
     return P, C, run
 
 
+def block_times(run, steps: int) -> list:
+    """us per step of 7 blocks of steps / 3 steps each of run(n), sorted (the median is [3])."""
+    n = max(1, steps // 3)
+    blocks = []
+    for _ in range(7):
+        t0 = time.perf_counter()
+        run(n)
+        blocks.append((time.perf_counter() - t0) / n * 1e6)
+    return sorted(blocks)
+
+
 def breakdown(controller: str = "IBTSMC", warmup: int = 3000, steps: int = 6000,
               h: float = 1e-3) -> dict:
     """{label: us per step}; "step" the whole step with the wrappers in place."""
@@ -309,13 +320,7 @@ def main(argv=None) -> None:
         return
     if a.plain:
         _, _, run = steady_pair(a.controller, a.warmup)
-        n = max(1, a.steps // 3)
-        blocks = []
-        for _ in range(7):
-            t0 = time.perf_counter()
-            run(n)
-            blocks.append((time.perf_counter() - t0) / n * 1e6)
-        blocks.sort()
+        blocks = block_times(run, a.steps)
         print(f"steady step in process: median {blocks[3]:.1f} us (blocks {blocks[0]:.1f}-{blocks[-1]:.1f})")
         return
     if a.count_only:
