@@ -566,7 +566,8 @@ def register(sub) -> None:
     p.add_argument("--tls-key", metavar="PEM")
     p.add_argument("--mode", choices=("cosim", "monolithic"), default="cosim",
                    help="cosim: the FMUs through FMI (default); monolithic: their slave classes "
-                   "in the workers, the same numbers without FMI (about 25 %% less time)")
+                   "in the workers, the same numbers without FMI, in less time (9-25 %% in the "
+                   "README's sweeps)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted study in --out")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--out", required=True, help="output folder")
