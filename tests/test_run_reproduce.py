@@ -159,6 +159,31 @@ def test_run_phases_tool_runs():
     assert sum(p.values()) == pytest.approx(wall)
 
 
+def test_whole_run_cost_variants_step_the_same_loop():
+    """docs/tools/whole_run_cost.py (the README's cost of a whole run's stepping): its three
+    variants of the scenario's master give the same u and x1 bit for bit (the tau_s connection
+    and the recording change what is read, not what is computed) over the first 0.3 s of
+    Case 2 (the transient, saturated), in process and through the FMUs; `full` records the
+    scenario's variables, the others nothing."""
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parent.parent / "docs" / "tools" / "whole_run_cost.py"
+    spec = importlib.util.spec_from_file_location("whole_run_cost", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    probe = [("controller", "u"), ("plant", "x1")]
+    for in_process in (True, False):
+        rows = {v: mod.master_for("case2", None, v, 0.3, in_process, record=probe).run().rows
+                for v in mod.VARIANTS}
+        assert len(rows["full"]) == 301
+        assert rows["no-record"] == rows["full"] and rows["bare"] == rows["full"]
+    assert len(mod.master_for("case1", None, "full", 0.01, True).record) == 27
+    assert mod.master_for("case1", None, "no-record", 0.01, True).record == []
+    assert mod.run_variant("case1", "IBC", "bare", 0.01, True) > 0.0
+    with pytest.raises(ValueError, match="unknown variant 'none'"):
+        mod.master_for("case1", None, "none", 0.01, True)
+
+
 @pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
 def test_native_probe_gives_the_same_bits(tmp_path):
     """docs/tools/native_probe.py (the note's estimate of native code): the models with every
