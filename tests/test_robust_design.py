@@ -523,21 +523,23 @@ def test_latency_sums_equal_the_direct_sums_and_cost_no_more_for_long_latencies(
 
 
 def _jump_run(jump_q, sigma_pos=1e-4, t_end=1.0, t_step=0.5, step=2.8, seed=5, sigma_rate=None,
-              lag=0):
+              lag=0, h=H, period=1):
     """The plant's known model moving from x = (0, 0.5, 0, 0.5, 0, 0.5) (measurements that
     change at every sample) with no torque, d2 stepping by `step`
     m/s^2 at t_step, measured at 1 kHz with white noise sigma_pos (the realistic suite's draw
     wire), the rates with 1 cm/s or 1 mrad/s (or sigma_rate), every channel `lag` samples late
     and the filter told so (est_delay); the default preset's estimator (with jump_q).
     Returns t, d2_hat, the vehicle's jump weight. The body follows the filter's own model
-    exactly (its prediction function with the true d2), so d2 is all the filter has to find."""
+    exactly (its prediction function with the true d2), so d2 is all the filter has to find.
+    `h`: the filter's (the host's) step, s; `period`: the sensors sample every `period` steps
+    and hold the sample in between (a 1 kHz sensor read every 0.5 ms: h = 5e-4, period = 2)."""
     v = cc.preset_values("IBTSMC", "tuned")
     p = pm.PlantParams()
     est = se.StateEstimator(p, v["est_sigma_pos"], v["est_sigma_rate"], v["est_q_acc"],
                             (v["est_q2"], v["est_q4"], v["est_q6"]), adaptive=True,
                             window=v["est_noise_window"], jump_q=jump_q,
                             jump_level=v["est_jump_level"], jump_window=v["est_jump_window"],
-                            jump_hold=v["est_jump_hold"], delays=(lag * H,) * 6)
+                            jump_hold=v["est_jump_hold"], delays=(lag * h * period,) * 6)
     fn = se.prediction_function(p)
     rng = np.random.default_rng(seed)
     x = [0.0, 0.5, 0.0, 0.5, 0.0, 0.5]
@@ -546,15 +548,17 @@ def _jump_run(jump_q, sigma_pos=1e-4, t_end=1.0, t_step=0.5, step=2.8, seed=5, s
     sig = [sigma_pos, sr[0], 1e-4, sr[1], 1e-4, sr[2]]
     past = [list(x)] * (lag + 1)     # the states of the last lag + 1 samples
     T, DH, M = [], [], []
-    for k in range(int(round(t_end / H))):
-        t = k * H
-        past = past[1:] + [list(x)]
-        y = list(np.asarray(past[0]) + np.asarray(sig) * rng.standard_normal(6))
+    y = None
+    for k in range(int(round(t_end / h))):
+        t = k * h
+        if k % period == 0:
+            past = past[1:] + [list(x)]
+            y = list(np.asarray(past[0]) + np.asarray(sig) * rng.standard_normal(6))
         post = est.correct(y)
         T.append(t); DH.append(post[1][0]); M.append(est.jump[0])
-        est.predict(post, 0.0, H, y=y)
+        est.predict(post, 0.0, h, y=y)
         d2 = step if t >= t_step else 0.0
-        x = list(fn((*x, 0.0, d2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5 * H, H, H)))
+        x = list(fn((*x, 0.0, d2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5 * h, h, h)))
     return np.array(T), np.array(DH), np.array(M)
 
 
@@ -576,6 +580,24 @@ def test_jump_detection_follows_a_disturbance_step_and_stays_quiet_without_one()
     assert abs(dh_off[k] - 2.8) > 0.3 * 2.8      # the detector does the work
     late = t >= 0.9                              # both settled on the step
     assert np.all(np.abs(dh_on[late] - 2.8) < 0.5)
+
+
+def test_jump_detection_counts_a_held_position_in_time_not_in_steps():
+    """est_jump leaves a position channel alone whose sample period is over 1.33 ms (a hold
+    fraction of 0.25 at the 1 ms step the rule was made at): a 500 Hz position read at 1 ms
+    (hold 0.5) gets no detection. A host stepping at 0.5 ms sees a 1 kHz sensor hold every
+    other sample, the same hold of 0.5; counted in steps that too lost the detector, and
+    A-BTSMC's realistic Case 2 diverged after the 15 s switch (docs/robustness.md,
+    "Communication step"). Now it fires within 30 ms of the step there and stays quiet before,
+    as at 1 ms; a 100 Hz sensor read at 0.5 ms (hold 0.95) is still left alone."""
+    t, dh, m = _jump_run(100.0, h=5e-4, period=2)
+    assert np.mean(m[(t >= 0.1) & (t < 0.5)] > 0.0) < 0.01
+    first = t[(t >= 0.5) & (m == 1.0)][0]
+    assert first - 0.5 < 0.03
+    _, _, m_slow = _jump_run(100.0, h=5e-4, period=20)
+    assert not m_slow.any()
+    _, _, m_500 = _jump_run(100.0, h=1e-3, period=2)
+    assert not m_500.any()
 
 
 def test_jump_detection_is_off_on_noise_free_measurements():

@@ -432,6 +432,15 @@ RESOLUTION_GIVE_UP = 100
 #: divergence risk (behind a 1 mm-quantized vehicle position, before RESOLUTION_FLOOR, Case 2
 #: diverged with detection on every axis)
 JUMP_AXES = (0,)
+#: jump detection leaves a position channel alone whose hold fraction (the share of samples
+#: that repeat the previous one) reaches this at the 1 ms step (JUMP_STEP_REF) it was made at:
+#: a sample period over 1 / (1 - 0.25) = 1.33 ms (a 100 Hz suite's fast gains of its 10 ms
+#: period made Case 2 diverge). Below that step the bound is that same period in time, so that
+#: a host stepping at 0.5 ms, which sees a 1 kHz position sensor repeat every other sample
+#: (hold 0.5), keeps the detector: counted in steps, it lost it, and A-BTSMC's realistic Case
+#: 2 diverged after the 15 s switch (6.06 cm at 1 ms). At and above 1 ms the bound stays 0.25.
+JUMP_HOLD_MAX = 0.25
+JUMP_STEP_REF = 1.0e-3
 
 #: latency: the estimate's bandwidth from a channel of latency D at most 1 / (this * D)
 LATENCY_MARGIN = 4.0
@@ -1052,14 +1061,16 @@ class StateEstimator:
         decay = math.exp(-dt / self.jump_hold)
         lag, xp, sc = self.lag, self.x, self.scale
         L = self.jump_level
+        hold_max = 1.0 - (1.0 - JUMP_HOLD_MAX) * (dt / JUMP_STEP_REF)
+        if hold_max < JUMP_HOLD_MAX:
+            hold_max = JUMP_HOLD_MAX
         for j in JUMP_AXES:
             ip = AXES[j][0]
             sig = self._jump_sigma[j]
             hit = False
-            # (a position held between samples is left alone: a 100 Hz suite's fast gains of
-            # the 10 ms period made Case 2 diverge)
+            # (a position held between samples, a period over 1.33 ms, is left alone)
             if (self._jump_noise[j] >= JUMP_MIN_SIGMA and (fresh is None or fresh[ip])
-                    and self.hold[ip] < 0.25):
+                    and self.hold[ip] < hold_max):
                 nu = (sc[ip] * y[ip] - (xp[ip] - lag[ip])) / sig
                 g = 1.0 if g1 > 1.0 else g1
                 gb = 1.0 if gb1 > 1.0 else gb1
