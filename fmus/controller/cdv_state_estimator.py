@@ -612,6 +612,7 @@ class StateEstimator:
         # measurement itself, so that a moving scale is not read as noise
         self.scale = [1.0] * 6
         self._K_dt = 0.0
+        self._jump_step = None   # _detect_jump's (dt, g, g_baseline, decay, hold bound)
         # sensor latency: P_j = the sum of the first j model increments, in a ring of the last
         # R (see _shift_increments; _lag_dt = 0: the ring is laid out at the next prediction)
         self._pre: list = []
@@ -1056,14 +1057,15 @@ class StateEstimator:
         between samples. (A quantized position is counted with at least one resolution of
         noise, RESOLUTION_FLOOR, which keeps its rounding below the threshold.) The fast gains' factor of q falls above the design noise (`jump_boost`). In the
         measurement's units times scale, as `correct`."""
-        g1 = dt / self.jump_window
-        gb1 = dt / JUMP_BASELINE
-        decay = math.exp(-dt / self.jump_hold)
+        c = self._jump_step
+        if c is None or c[0] != dt:   # what depends on the step only, once per step size
+            hold_max = 1.0 - (1.0 - JUMP_HOLD_MAX) * (dt / JUMP_STEP_REF)
+            c = self._jump_step = (dt, dt / self.jump_window, dt / JUMP_BASELINE,
+                                   math.exp(-dt / self.jump_hold),
+                                   hold_max if hold_max > JUMP_HOLD_MAX else JUMP_HOLD_MAX)
+        _, g1, gb1, decay, hold_max = c
         lag, xp, sc = self.lag, self.x, self.scale
         L = self.jump_level
-        hold_max = 1.0 - (1.0 - JUMP_HOLD_MAX) * (dt / JUMP_STEP_REF)
-        if hold_max < JUMP_HOLD_MAX:
-            hold_max = JUMP_HOLD_MAX
         for j in JUMP_AXES:
             ip = AXES[j][0]
             sig = self._jump_sigma[j]
