@@ -173,15 +173,15 @@ def test_whole_run_cost_variants_step_the_same_loop():
     spec.loader.exec_module(mod)
     probe = [("controller", "u"), ("plant", "x1")]
     for in_process in (True, False):
-        rows = {v: mod.master_for("case2", None, v, 0.3, in_process, record=probe).run().rows
+        rows = {v: mod.run_variant("case2", None, v, 0.3, in_process, record=probe).rows
                 for v in mod.VARIANTS}
         assert len(rows["full"]) == 301
         assert rows["no-record"] == rows["full"] and rows["bare"] == rows["full"]
-    assert len(mod.master_for("case1", None, "full", 0.01, True).record) == 27
-    assert mod.master_for("case1", None, "no-record", 0.01, True).record == []
-    assert mod.run_variant("case1", "IBC", "bare", 0.01, True) > 0.0
+    assert len(mod.prepared_for("case1", None, "full", 0.01).bound.record) == 27
+    assert mod.prepared_for("case1", None, "no-record", 0.01).bound.record == []
+    assert mod.run_variant("case1", "IBC", "bare", 0.01, True).wall_time_s > 0.0
     with pytest.raises(ValueError, match="unknown variant 'none'"):
-        mod.master_for("case1", None, "none", 0.01, True)
+        mod.prepared_for("case1", None, "none", 0.01)
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")

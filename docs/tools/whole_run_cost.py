@@ -5,8 +5,9 @@ the load of a shared machine) or timed.
     python docs/tools/whole_run_cost.py --count [SCENARIO] [--controller IBTSMC] [--in-process]
     python docs/tools/whole_run_cost.py --time [SCENARIO] [--repeat 6] [--stop-time 5]
 
-The variants, each the co-simulation master (master/cosim.py) on the scenario's FMUs (or, with
-`--in-process`, on their slave classes, without FMI):
+The variants, each the scenario run as `cdvsim run` runs it (run_cmd.execute: the
+co-simulation master on the scenario's FMUs, or with `--in-process` on their slave classes,
+without FMI, as `--mode monolithic`), with other connections or recording:
 
 - `full`: the scenario as `cdvsim run` steps it: its connections, its recorded variables;
 - `no-record`: the same without recording (nothing read beyond what the connections read);
@@ -34,38 +35,36 @@ import sys
 VARIANTS = ("full", "no-record", "bare")
 
 
-def master_for(scenario: str, controller: str | None, variant: str, stop_time: float,
-               in_process: bool = False, record=None):
-    """The scenario's Master (not yet run) in `variant` (module docstring), to `stop_time` s;
-    `record` ((instance, variable) pairs) replaces the variant's recording."""
+def prepared_for(scenario: str, controller: str | None, variant: str, stop_time: float,
+                 record=None):
+    """The scenario prepared as `cdvsim run` prepares it, to `stop_time` s, with the
+    connections and recording of `variant` (module docstring); `record` ((instance, variable)
+    pairs) replaces the variant's recording."""
+    from dataclasses import replace
+
     from cdvsim.master import run_cmd
-    from cdvsim.master.cosim import Connection, Master
-    from cdvsim.master.slaves import FmuSlave, InProcessSlave
 
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r} (known: {', '.join(VARIANTS)})")
     prep = run_cmd.prepare(scenario, controller, None, [], stop_time=stop_time)
-    b, sc = prep.bound, prep.scenario
-    conns = list(b.connections)
-    if variant == "bare":
-        conns = [(s, d) for s, d in conns if s[1] != "tau_s"]
-    slaves = {i: (InProcessSlave(sc.components[i].fmu, i) if in_process else FmuSlave(p, i))
-              for i, p in prep.fmus.items()}
-    return Master(slaves, [Connection(s, d) for s, d in conns], sc.step_size, sc.stop_time,
-                  sc.start_time, sc.algorithm, sources=b.sources,
-                  record=(record if record is not None
-                          else list(b.record) if variant == "full" else []),
-                  start_values=b.start_values)
+    b = prep.bound
+    conns = [(s, d) for s, d in b.connections if variant != "bare" or s[1] != "tau_s"]
+    rec = record if record is not None else list(b.record) if variant == "full" else []
+    return replace(prep, bound=replace(b, connections=conns, record=rec))
 
 
 def run_variant(scenario: str, controller: str | None, variant: str, stop_time: float,
-                in_process: bool = False) -> float:
-    """Seconds per step of one run of `variant` (its status must be ok)."""
-    m = master_for(scenario, controller, variant, stop_time, in_process)
-    r = m.run()
+                in_process: bool = False, record=None):
+    """One run of `variant` through `cdvsim run`'s execute (the FMUs, or with `in_process`
+    their slave classes: --mode monolithic); its status must be ok. Returns the RunResult
+    (wall_time_s / n_steps: seconds per step)."""
+    from cdvsim.master import run_cmd
+
+    prep = prepared_for(scenario, controller, variant, stop_time, record)
+    r = run_cmd.execute(prep, "monolithic" if in_process else "cosim")
     if r.status != "ok":
         raise RuntimeError(f"{variant}: {r.error}")
-    return r.wall_time_s / m.n_steps
+    return r
 
 
 def count(scenario: str, controller: str | None, variant: str, in_process: bool = False,
@@ -113,7 +112,8 @@ def main(argv=None) -> None:
     us = {v: [] for v in VARIANTS}
     for _ in range(a.repeat):
         for v in VARIANTS:
-            us[v].append(1e6 * run_variant(a.scenario, a.controller, v, a.stop_time, a.in_process))
+            r = run_variant(a.scenario, a.controller, v, a.stop_time, a.in_process)
+            us[v].append(1e6 * r.wall_time_s / r.n_steps)
     for v in VARIANTS[::-1]:
         print(f"{v:10s} {statistics.median(us[v]):7.1f} us per step "
               f"({min(us[v]):.1f}-{max(us[v]):.1f}, {a.repeat} runs)")
